@@ -1,0 +1,277 @@
+"""The vector field: two rigid phalanges, the tip drive, the MTCs and the Hill MTUs.
+
+Equations and symbols follow MODEL.md Secs. 2-7 (paper eqs. 3-23). One function,
+`evaluate`, computes the state derivative together with every derived quantity
+(forces, positions, energies), so the solver and the outputs share one implementation.
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+from jaxtyping import Array, Float
+
+from ._params import Params
+from ._paths import desired_tip
+
+# Beyond this exponent the PE law continues linearly (C1), so a wild Newton iterate
+# cannot overflow exp(); exp(30) ~ 1e13, i.e. a strain of ~4 at the reference b.
+_EXP_CAP = 30.0
+_TINY = 1e-30
+
+
+def matvec(m, v):
+    """m @ v for a 3x3 matrix, as a broadcast multiply-add (tiny dots are slow on CPU)."""
+    return jnp.sum(m * v[..., None, :], axis=-1)
+
+
+def safe_norm(v, axis=-1):
+    """Euclidean norm whose gradient at v = 0 is 0, not NaN (double-where)."""
+    sq = jnp.sum(v * v, axis=axis)
+    ok = sq > _TINY
+    return jnp.where(ok, jnp.sqrt(jnp.where(ok, sq, 1.0)), 0.0)
+
+
+def capped_exp(x):
+    """exp(x) for x <= cap, then its tangent line: finite and C1 everywhere."""
+    xc = jnp.minimum(x, _EXP_CAP)
+    return jnp.exp(xc) * (1.0 + jnp.maximum(x - _EXP_CAP, 0.0))
+
+
+def capped_exp_integral(x):
+    """Integral of `capped_exp` from 0 to x (for the PE stored energy)."""
+    xc = jnp.minimum(x, _EXP_CAP)
+    d = jnp.maximum(x - _EXP_CAP, 0.0)
+    return jnp.exp(xc) - 1.0 + jnp.exp(xc) * (d + d**2 / 2)
+
+
+class Body(eqx.Module):
+    """Rigid-body state (MODEL.md Sec. 2): 21 numbers."""
+
+    p: Float[Array, "3"]  # linear momentum [kg m/s], {0}
+    h: Float[Array, "3"]  # angular momentum about C [kg m^2/s], {0}
+    rot: Float[Array, "3 3"]  # R, body to {0}
+    r_c: Float[Array, "3"]  # position of C [m], {0}
+    theta: Float[Array, "3"]  # rotational-coupling displacement theta_b [rad], body axes
+
+
+class Muscles(eqx.Module):
+    """Per-MTU states (MODEL.md Secs. 6-7), each of shape (n_mtu,)."""
+
+    q_se: Float[Array, " n"]  # SE extension [m]
+    q_pe: Float[Array, " n"]  # PE (and DE) extension [m]
+    p_dm: Float[Array, " n"]  # momentum of the free-end point mass [kg m/s]
+    eps: Float[Array, " n"]  # MTC error epsilon [m]
+
+
+class Ledger(eqx.Module):
+    """Running energy integrals [J]: work put in by the sources and heat dissipated."""
+
+    work_drive: Float[Array, ""]  # int F_dv . v_d dt (flow source on the virtual tip)
+    work_mtc: Float[Array, " n"]  # int F_CF s_dot dt per MTU (controller effort sources)
+    joint_t: Float[Array, "2"]  # translational dampers (virtual, real)
+    joint_r: Float[Array, "2"]  # rotational dampers (virtual, real)
+    drive: Float[Array, ""]  # drive damper R_d
+    de: Float[Array, " n"]  # MTU damping elements R_DE
+
+
+class State(eqx.Module):
+    virtual: Body
+    real: Body
+    q_d: Float[Array, "3"]  # drive spring displacement [m]
+    mtu: Muscles
+    ledger: Ledger | None  # None when energy accounting is off
+
+
+def initial_state(params: Params, energy: bool = True) -> State:
+    """Rest, upright, everything zero except R = I and r_C = C (MODEL.md Sec. 8)."""
+    n = params.n_mtu
+    zeros3 = jnp.zeros(3)
+
+    def body():
+        return Body(zeros3, zeros3, jnp.eye(3), params.phalange.com, zeros3)
+
+    zn = jnp.zeros(n)
+    return State(
+        virtual=body(),
+        real=body(),
+        q_d=zeros3,
+        mtu=Muscles(zn, zn, zn, zn),
+        ledger=Ledger(jnp.zeros(()), zn, jnp.zeros(2), jnp.zeros(2), jnp.zeros(()), zn)
+        if energy
+        else None,
+    )
+
+
+class Kinematics(eqx.Module):
+    """Velocities and body-point positions of one phalange."""
+
+    omega: Float[Array, "3"]  # angular velocity [rad/s], {0}
+    v_c: Float[Array, "3"]  # velocity of C [m/s]
+    omega_b: Float[Array, "3"]  # angular velocity in body axes [rad/s]
+
+
+def _kinematics(b: Body, params: Params) -> Kinematics:
+    ph = params.phalange
+    # omega = (R I_b R^T)^-1 h = R I_b^-1 R^T h for orthonormal R; no inversion needed.
+    omega_b = matvec(b.rot.T, b.h) / ph.inertia
+    return Kinematics(omega=matvec(b.rot, omega_b), v_c=b.p / ph.mass, omega_b=omega_b)
+
+
+def _point(b: Body, k: Kinematics, params: Params, x_body):
+    """Position and velocity in {0} of body points `x_body` (..., 3) [m], [m/s]."""
+    arm = matvec(b.rot, x_body - params.phalange.com)
+    return b.r_c + arm, k.v_c + jnp.cross(k.omega, arm), arm
+
+
+def _coupling(b: Body, k: Kinematics, params: Params):
+    """Joint forces at O11 (eqs. 10-15): force [N], torque [N m] in {0}, powers [W]."""
+    j = params.joint
+    base = jnp.zeros(3)
+    r_o, v_o, arm_o = _point(b, k, params, base)
+    f_t = -j.kt * r_o - j.rt * v_o
+    tau = matvec(b.rot, -j.kr * b.theta - j.rr * k.omega_b)
+    energy = 0.5 * jnp.sum(j.kt * r_o**2) + 0.5 * jnp.sum(j.kr * b.theta**2)
+    heat_t = jnp.sum(j.rt * v_o**2)
+    heat_r = jnp.sum(j.rr * k.omega_b**2)
+    return f_t, jnp.cross(arm_o, f_t) + tau, energy, heat_t, heat_r
+
+
+def _body_rates(b: Body, k: Kinematics, force, torque) -> Body:
+    """p' = sum F, h' = sum r x F + tau, R' = [w x] R, r_C' = v_C, theta_b' = omega_b."""
+    rot_dot = jnp.cross(k.omega, b.rot.T).T  # [w x] R, column by column
+    return Body(force, torque, rot_dot, k.v_c, k.omega_b)
+
+
+class Aux(eqx.Module):
+    """Derived quantities at one instant (all SI); n = number of MTUs."""
+
+    desired_tip: Float[Array, "3"]
+    virtual_tip: Float[Array, "3"]
+    real_tip: Float[Array, "3"]
+    insertion: Float[Array, "n 3"]  # real insertion points P_i in {0}
+    virtual_insertion: Float[Array, "n 3"]
+    tendon_length: Float[Array, " n"]  # |H_i - P_i|
+    virtual_tendon_length: Float[Array, " n"]
+    f_dv: Float[Array, "3"]  # drive force on the virtual tip
+    f_cf: Float[Array, " n"]
+    f_se: Float[Array, " n"]
+    f_pe: Float[Array, " n"]
+    f_de: Float[Array, " n"]
+    eps_dot: Float[Array, " n"]
+    stored: dict  # name -> stored energy [J]
+    power_in: Float[Array, ""]  # [W]
+
+
+def evaluate(t, y: State, params: Params) -> tuple[State, Aux]:
+    """State derivative dy/dt and the derived quantities at time t [s]."""
+    ph, mtu, ctl, drv = params.phalange, params.mtu, params.controller, params.drive
+    vb, rb = y.virtual, y.real
+    vk, rk = _kinematics(vb, params), _kinematics(rb, params)
+    gravity_force = ph.mass * params.gravity
+
+    # Virtual phalange driven at its tip by the flow source (MODEL.md Sec. 4).
+    tip_d, v_d = desired_tip(t, params.path, ph)
+    tip_v, v_tip_v, arm_tip = _point(vb, vk, params, ph.tip)
+    qd_dot = v_d - v_tip_v
+    f_dv = drv.kd * y.q_d + drv.rd * qd_dot
+    fv_t, mv_t, ev_joint, hv_t, hv_r = _coupling(vb, vk, params)
+    d_virtual = _body_rates(
+        vb, vk, fv_t + f_dv + gravity_force, mv_t + jnp.cross(arm_tip, f_dv)
+    )
+
+    # Lines of pull, real and virtual (MODEL.md Sec. 5).
+    r_p, v_p, arm_p = _point(rb, rk, params, mtu.insertions)
+    r_pv, v_pv, _ = _point(vb, vk, params, mtu.insertions)
+    d, dv = mtu.origins - r_p, mtu.origins - r_pv
+    length, length_v = safe_norm(d), safe_norm(dv)
+    u = d / jnp.maximum(length, _TINY)[:, None]
+    uv = dv / jnp.maximum(length_v, _TINY)[:, None]
+    s_p = jnp.sum(u * v_p, axis=-1)  # insertion speed toward the origin
+
+    # Muscle-tendon controllers, eq. 17 (muscles only pull).
+    m = y.mtu
+    eps_dot = jnp.sum(uv * v_pv, axis=-1) - s_p
+    f_cf = jnp.maximum(ctl.kp * m.eps + ctl.rd * eps_dot + ctl.pretension, 0.0)
+
+    # Hill MTUs, eqs. 19-21 (tension-only SE, exponential PE in parallel with R_DE).
+    strain = mtu.pe_b * m.q_pe / mtu.rest_length
+    f_se = mtu.kse * jnp.maximum(m.q_se, 0.0)
+    f_pe = mtu.pe_a * (capped_exp(strain) - 1.0)
+    f_de = f_se - f_pe
+    qpe_dot = f_de / mtu.rde
+    s_dm = m.p_dm / mtu.free_mass
+    d_mtu = Muscles(
+        q_se=s_dm - qpe_dot - s_p, q_pe=qpe_dot, p_dm=f_cf - f_se, eps=eps_dot
+    )
+
+    # Real phalange: joint coupling plus the MTU forces at the insertions (eqs. 22-23).
+    fr_t, mr_t, er_joint, hr_t, hr_r = _coupling(rb, rk, params)
+    f_mtu = f_se[:, None] * u
+    d_real = _body_rates(
+        rb,
+        rk,
+        fr_t + jnp.sum(f_mtu, axis=0) + gravity_force,
+        mr_t + jnp.sum(jnp.cross(arm_p, f_mtu), axis=0),
+    )
+
+    # Energy bookkeeping: sources in, dissipation out, stored in between.
+    p_drive = jnp.dot(f_dv, v_d)
+    p_mtc = f_cf * s_dm
+    d_ledger = None
+    if y.ledger is not None:
+        d_ledger = Ledger(
+            work_drive=p_drive,
+            work_mtc=p_mtc,
+            joint_t=jnp.stack([hv_t, hr_t]),
+            joint_r=jnp.stack([hv_r, hr_r]),
+            drive=drv.rd * jnp.sum(qd_dot**2),
+            de=f_de**2 / mtu.rde,
+        )
+    stored = {
+        "kinetic_virtual": _kinetic(vb, vk, ph),
+        "kinetic_real": _kinetic(rb, rk, ph),
+        "joint_virtual": ev_joint,
+        "joint_real": er_joint,
+        "drive_spring": 0.5 * drv.kd * jnp.sum(y.q_d**2),
+        "gravity": -jnp.dot(gravity_force, vb.r_c + rb.r_c),
+        "free_mass": jnp.sum(m.p_dm**2) / (2 * mtu.free_mass),
+        "se": jnp.sum(0.5 * mtu.kse * jnp.maximum(m.q_se, 0.0) ** 2),
+        "pe": jnp.sum(
+            mtu.pe_a * (mtu.rest_length / mtu.pe_b * capped_exp_integral(strain) - m.q_pe)
+        ),
+    }
+    dy = State(d_virtual, d_real, qd_dot, d_mtu, d_ledger)
+    aux = Aux(
+        desired_tip=tip_d,
+        virtual_tip=tip_v,
+        real_tip=_point(rb, rk, params, ph.tip)[0],
+        insertion=r_p,
+        virtual_insertion=r_pv,
+        tendon_length=length,
+        virtual_tendon_length=length_v,
+        f_dv=f_dv,
+        f_cf=f_cf,
+        f_se=f_se,
+        f_pe=f_pe,
+        f_de=f_de,
+        eps_dot=eps_dot,
+        stored=stored,
+        power_in=p_drive + jnp.sum(p_mtc),
+    )
+    return dy, aux
+
+
+def _kinetic(b: Body, k: Kinematics, ph) -> Float[Array, ""]:
+    return 0.5 * jnp.dot(b.p, b.p) / ph.mass + 0.5 * jnp.dot(k.omega, b.h)
+
+
+def vector_field(t, y: State, params: Params) -> State:
+    """dy/dt, for `diffrax.ODETerm`."""
+    return evaluate(t, y, params)[0]
+
+
+def observe(ts, ys: State, params: Params) -> Aux:
+    """`Aux` at every saved time (vmapped over the leading axis)."""
+    return jax.vmap(lambda t, y: evaluate(t, y, params)[1])(ts, ys)

@@ -1,0 +1,213 @@
+"""Integrating the model with diffrax and packaging the result as a `Trajectory`."""
+
+from __future__ import annotations
+
+import diffrax as dfx
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import optimistix as optx
+from jax.flatten_util import ravel_pytree
+from jaxtyping import Array, Float, Int
+
+from ._dynamics import State, initial_state, observe, vector_field
+from ._params import Config, Options, Params
+from ._paths import desired_angle
+
+RESULTS = dfx.RESULTS
+
+
+SOLVERS = {
+    "kvaerno3": dfx.Kvaerno3,
+    "kvaerno4": dfx.Kvaerno4,
+    "kvaerno5": dfx.Kvaerno5,
+    "tsit5": dfx.Tsit5,
+    "dopri5": dfx.Dopri5,
+    "dopri8": dfx.Dopri8,
+}
+
+
+class Energy(eqx.Module):
+    """Energy accounts on the save grid [J]; each array has shape (n_save,) or (n_save, n).
+
+    Balance: input = (stored - stored[0]) + dissipated, so `residual` ~ 0.
+    """
+
+    stored: dict  # element -> stored energy
+    dissipated: dict  # element -> heat dissipated since t = 0
+    input: dict  # source -> work done since t = 0
+    residual: Float[Array, " t"]  # sum(input) - (sum(stored) - sum(stored)[0]) - sum(dissipated)
+
+
+class Stats(eqx.Module):
+    num_steps: Int[Array, ""]
+    num_accepted: Int[Array, ""]
+    num_rejected: Int[Array, ""]
+    result: RESULTS
+
+
+class Trajectory(eqx.Module):
+    """A simulated run on the save grid; positions in {0} [m], forces [N], n = n_mtu."""
+
+    t: Float[Array, " t"]  # [s]
+    desired_angle: Float[Array, " t"]  # theta_d or theta_c [rad]
+    desired_tip: Float[Array, "t 3"]
+    real_com: Float[Array, "t 3"]
+    virtual_com: Float[Array, "t 3"]
+    real_tip: Float[Array, "t 3"]
+    virtual_tip: Float[Array, "t 3"]
+    real_rot: Float[Array, "t 3 3"]  # R, body to {0}
+    virtual_rot: Float[Array, "t 3 3"]
+    real_angle: Float[Array, "t 3"]  # joint angles theta_b (body axes) [rad]
+    virtual_angle: Float[Array, "t 3"]
+    insertion: Float[Array, "t n 3"]  # real insertion points P_i
+    origins: Float[Array, "n 3"]  # H_i
+    q_se: Float[Array, "t n"]  # [m]
+    q_pe: Float[Array, "t n"]  # [m]
+    f_se: Float[Array, "t n"]
+    f_pe: Float[Array, "t n"]
+    f_de: Float[Array, "t n"]
+    f_cf: Float[Array, "t n"]
+    eps: Float[Array, "t n"]  # MTC error [m]
+    eps_dot: Float[Array, "t n"]  # [m/s]
+    tendon_length: Float[Array, "t n"]  # |H_i - P_i| [m]
+    virtual_tendon_length: Float[Array, "t n"]
+    energy: Energy | None  # None when options.energy is off
+    stats: Stats
+    state: State  # the raw solver states on the grid
+
+
+def _solver(options: Options):
+    try:
+        cls = SOLVERS[options.solver]
+    except KeyError:
+        raise ValueError(
+            f"solver.name: unknown solver {options.solver!r}; expected one of {sorted(SOLVERS)}"
+        ) from None
+    if issubclass(cls, dfx.AbstractImplicitSolver):
+        chord = dfx.VeryChord(options.rtol, options.atol, optx.rms_norm, options.kappa)
+        return cls(root_finder=chord)
+    return cls()
+
+
+def solve(
+    params: Params,
+    options: Options,
+    *,
+    throw: bool = True,
+    adjoint: dfx.AbstractAdjoint | None = None,
+    progress: bool = False,
+) -> Trajectory:
+    """Integrate the model from rest over [0, t_end] and sample it every `save_dt`.
+
+    Pure and jit-/vmap-/grad-compatible. With `throw=True` a failed solve raises at run
+    time (`eqx.error_if`); with `throw=False` the failure is reported in
+    `trajectory.stats.result` and the states after it are non-finite.
+    """
+    y0, unravel = ravel_pytree(initial_state(params, options.energy))
+
+    def field(t, y, args):
+        return ravel_pytree(vector_field(t, unravel(y), args))[0]
+
+    ts = jnp.linspace(0.0, options.t_end, options.n_save)
+    # The energy ledger (last in the flat state) is a pure quadrature that feeds nothing
+    # back, so only the physical states steer the step size.
+    n_phys = ravel_pytree(initial_state(params, energy=False))[0].size
+    controller = dfx.PIDController(
+        rtol=options.rtol,
+        atol=options.atol,
+        pcoeff=options.pcoeff,
+        icoeff=options.icoeff,
+        norm=lambda err: optx.rms_norm(err[:n_phys]),
+    )
+    if params.path.kind == "circumduction":  # v_d jumps at t_start (eq. 27)
+        controller = dfx.ClipStepSizeController(controller, jump_ts=params.path.t_start[None])
+    sol = dfx.diffeqsolve(
+        dfx.ODETerm(field),
+        _solver(options),
+        t0=0.0,
+        t1=options.t_end,
+        dt0=None,
+        y0=y0,
+        args=params,
+        saveat=dfx.SaveAt(ts=ts),
+        stepsize_controller=controller,
+        max_steps=options.max_steps,
+        adjoint=dfx.RecursiveCheckpointAdjoint() if adjoint is None else adjoint,
+        throw=False,
+        progress_meter=dfx.TqdmProgressMeter() if progress else dfx.NoProgressMeter(),
+    )
+    result = sol.result
+    finite = jnp.all(jnp.isfinite(sol.ys))
+    result = RESULTS.where(finite | (result != RESULTS.successful), result, RESULTS.nonfinite)
+    traj = _package(sol.ts, jax.vmap(unravel)(sol.ys), params, sol.stats, result)
+    if throw:
+        traj = result.error_if(traj, result != RESULTS.successful)
+    return traj
+
+
+def _energy(ys: State, stored: dict) -> Energy | None:
+    led = ys.ledger
+    if led is None:
+        return None
+    dissipated = {
+        "joint_translational": led.joint_t,
+        "joint_rotational": led.joint_r,
+        "drive_damper": led.drive,
+        "mtu_damper": led.de,
+    }
+    inputs = {"drive": led.work_drive, "controllers": led.work_mtc}
+
+    def total(d):
+        return sum(jnp.sum(v.reshape(v.shape[0], -1), axis=1) for v in d.values())
+
+    s = total(stored)
+    residual = total(inputs) - (s - s[0]) - total(dissipated)
+    return Energy(stored, dissipated, inputs, residual)
+
+
+def _package(ts, ys: State, params: Params, stats, result) -> Trajectory:
+    aux = observe(ts, ys, params)
+    return Trajectory(
+        t=ts,
+        desired_angle=jax.vmap(lambda t: desired_angle(t, params.path)[0])(ts),
+        desired_tip=aux.desired_tip,
+        real_com=ys.real.r_c,
+        virtual_com=ys.virtual.r_c,
+        real_tip=aux.real_tip,
+        virtual_tip=aux.virtual_tip,
+        real_rot=ys.real.rot,
+        virtual_rot=ys.virtual.rot,
+        real_angle=ys.real.theta,
+        virtual_angle=ys.virtual.theta,
+        insertion=aux.insertion,
+        origins=params.mtu.origins,
+        q_se=ys.mtu.q_se,
+        q_pe=ys.mtu.q_pe,
+        f_se=aux.f_se,
+        f_pe=aux.f_pe,
+        f_de=aux.f_de,
+        f_cf=aux.f_cf,
+        eps=ys.mtu.eps,
+        eps_dot=aux.eps_dot,
+        tendon_length=aux.tendon_length,
+        virtual_tendon_length=aux.virtual_tendon_length,
+        energy=_energy(ys, aux.stored),
+        stats=Stats(
+            num_steps=stats["num_steps"],
+            num_accepted=stats["num_accepted_steps"],
+            num_rejected=stats["num_rejected_steps"],
+            result=result,
+        ),
+        state=ys,
+    )
+
+
+def simulate(config: Config, *, throw: bool = True, progress: bool = False) -> Trajectory:
+    """Simulate a `Config` (see `load_config`); jit-compiled, composable with jit/vmap/grad."""
+    return _solve_jit(config.params, config.options, throw, progress)
+
+
+@eqx.filter_jit
+def _solve_jit(params, options, throw, progress):
+    return solve(params, options, throw=throw, progress=progress)
