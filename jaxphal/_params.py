@@ -120,10 +120,7 @@ class Options:
     """Static choices of a solve: changing any of them recompiles.
 
     `solver` is a diffrax solver name; `pcoeff`/`icoeff` are the PID step-size
-    controller's coefficients; `kappa` is the implicit solvers' Newton (chord) stopping
-    tolerance relative to rtol/atol (diffrax's 0.01 rejects most large steps here for
-    non-convergence, at no gain in accuracy); the solution is saved at
-    t = 0, save_dt, ..., t_end.
+    controller's coefficients; the solution is saved at t = 0, save_dt, ..., t_end.
     """
 
     t_end: float = 60.0  # [s]
@@ -134,7 +131,6 @@ class Options:
     max_steps: int = 20_000
     pcoeff: float = 0.3
     icoeff: float = 0.3
-    kappa: float = 0.5  # Newton stopping tolerance, as a fraction of the step tolerance
     energy: bool = True  # integrate the energy ledger alongside the state
 
     @property

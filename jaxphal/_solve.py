@@ -6,6 +6,7 @@ import diffrax as dfx
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 import optimistix as optx
 from jax.flatten_util import ravel_pytree
 from jaxtyping import Array, Float, Int
@@ -85,8 +86,10 @@ def _solver(options: Options):
             f"solver.name: unknown solver {options.solver!r}; expected one of {sorted(SOLVERS)}"
         ) from None
     if issubclass(cls, dfx.AbstractImplicitSolver):
-        chord = dfx.VeryChord(options.rtol, options.atol, optx.rms_norm, options.kappa)
-        return cls(root_finder=chord)
+        # Full Newton, not diffrax's default chord iteration: with the Jacobian frozen
+        # over a step the stage solves diverge for circumduction (the tip drive keeps
+        # the virtual phalange under ~5 N tension), costing ~10x more steps.
+        return cls(root_finder=optx.Newton(options.rtol, options.atol, optx.rms_norm))
     return cls()
 
 
@@ -141,9 +144,7 @@ def solve(
     finite = jnp.all(jnp.isfinite(sol.ys))
     result = RESULTS.where(finite | (result != RESULTS.successful), result, RESULTS.nonfinite)
     traj = _package(sol.ts, jax.vmap(unravel)(sol.ys), params, sol.stats, result)
-    if throw:
-        traj = result.error_if(traj, result != RESULTS.successful)
-    return traj
+    return check(traj) if throw else traj
 
 
 def _energy(ys: State, stored: dict) -> Energy | None:
@@ -203,11 +204,47 @@ def _package(ts, ys: State, params: Params, stats, result) -> Trajectory:
     )
 
 
+class SimulationError(RuntimeError):
+    """A solve that did not reach t_end; the message says why, in one line."""
+
+
+def status(result) -> str:
+    """Short name of a concrete `RESULTS` item: 'ok', 'max_steps_reached', ..."""
+    if result == RESULTS.successful:
+        return "ok"
+    for name, item in RESULTS._name_to_item.items():  # equinox Enumeration's name table
+        if result == item:
+            return name
+    return "failed"
+
+
+def check(traj: Trajectory) -> Trajectory:
+    """Raise if the solve failed: `SimulationError` when concrete, else `eqx.error_if`."""
+    result = traj.stats.result
+    if isinstance(result._value, jax.core.Tracer):
+        return result.error_if(traj, result != RESULTS.successful)
+    if result != RESULTS.successful:
+        finite = np.isfinite(np.asarray(traj.real_com)).all(axis=1)
+        t_ok = float(np.asarray(traj.t)[finite][-1]) if finite.any() else 0.0
+        raise SimulationError(
+            f"solve failed after t = {t_ok:g} s ({int(traj.stats.num_steps)} steps): "
+            f"{RESULTS[result]}"
+        )
+    return traj
+
+
 def simulate(config: Config, *, throw: bool = True, progress: bool = False) -> Trajectory:
-    """Simulate a `Config` (see `load_config`); jit-compiled, composable with jit/vmap/grad."""
-    return _solve_jit(config.params, config.options, throw, progress)
+    """Simulate a `Config` (see `load_config`) and return its `Trajectory`.
+
+    Jit-compiled; composes with `jax.jit`, `jax.vmap` and `jax.grad` (the parameters
+    are traced, the options static). A failed solve raises `SimulationError` (or, under
+    a transformation, an `eqx.error_if` runtime error); `throw=False` returns it with
+    `stats.result` set instead. `progress=True` shows a tqdm bar.
+    """
+    traj = _solve_jit(config.params, config.options, progress)
+    return check(traj) if throw else traj
 
 
 @eqx.filter_jit
-def _solve_jit(params, options, throw, progress):
-    return solve(params, options, throw=throw, progress=progress)
+def _solve_jit(params, options, progress):
+    return solve(params, options, throw=False, progress=progress)

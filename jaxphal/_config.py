@@ -1,0 +1,373 @@
+"""TOML configs: schema, validation, overrides, and conversion to `Config`.
+
+Every error is a `ConfigError` whose message names the key (or file) and the problem
+in one line, e.g. ``controller.kp: must be >= 0, got -1.0``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import os
+import tomllib
+from collections.abc import Iterable, Mapping
+from typing import Any
+
+import equinox as eqx
+import jax.numpy as jnp
+import numpy as np
+
+from ._params import MTU, Config, Controller, Drive, Joint, Options, Params, Path, Phalange
+from ._paths import KINDS
+
+
+class ConfigError(ValueError):
+    """A config file, key or value that cannot be used; the message is one line."""
+
+
+@dataclasses.dataclass(frozen=True)
+class Spec:
+    kind: str  # "float" | "vec3" | "points" | "int" | "bool" | "choice"
+    unit: str
+    doc: str
+    check: str = ""  # "" | ">0" | ">=0"
+    choices: tuple = ()
+    default: Any = None  # None: required
+
+
+_RR = ("flexion", "adduction")  # rest-to-rest kinds
+SCHEMA: dict[str, dict[str, Spec]] = {
+    "phalange": {
+        "length": Spec("float", "m", "length l", ">0"),
+        "radius": Spec("float", "m", "radius r", ">0"),
+        "mass": Spec("float", "kg", "mass m", ">0"),
+    },
+    "joint": {
+        "kt": Spec("vec3", "N/m", "translational stiffness K_t, inertial x y z", ">=0"),
+        "rt": Spec("vec3", "N s/m", "translational damping R_t, inertial x y z", ">=0"),
+        "kr": Spec("vec3", "N m/rad", "rotational stiffness K_r, body x y z", ">=0"),
+        "rr": Spec("vec3", "N m s/rad", "rotational damping R_r, body x y z", ">=0"),
+    },
+    "drive": {
+        "kd": Spec("float", "N/m", "tip drive stiffness K_d", ">0"),
+        "rd": Spec("float", "N s/m", "tip drive damping R_d", ">=0"),
+    },
+    "controller": {
+        "kp": Spec("float", "N/m", "MTC proportional gain K_P", ">=0"),
+        "rd": Spec("float", "N s/m", "MTC derivative gain R_D", ">=0"),
+        "pretension": Spec("float", "N", "pre-tension F_PT", ">=0"),
+    },
+    "mtu": {
+        "kse": Spec("float", "N/m", "series-elastic stiffness K_SE", ">0"),
+        "rde": Spec("float", "N s/m", "damping element R_DE", ">0"),
+        "pe_a": Spec("float", "N", "PE force scale a in a (exp(b q_PE / L0) - 1)", ">0"),
+        "pe_b": Spec("float", "-", "PE exponent b", ">0"),
+        "rest_length": Spec("float", "m", "muscle rest length L0", ">0"),
+        "free_mass": Spec("float", "kg", "free-end point mass delta m", ">0"),
+        "insertions": Spec("points", "m", "insertions P_i, phalange body coordinates"),
+        "origins": Spec("points", "m", "origins H_i, inertial frame"),
+    },
+    "trajectory": {
+        "kind": Spec("choice", "", "desired motion", choices=KINDS),
+        "t_start": Spec("float", "s", "start of the motion", ">=0"),
+        "amplitude": Spec("float", "rad", "rest-to-rest angle theta_f", choices=_RR),
+        "rise": Spec("float", "s", "duration of the outward motion", ">0", choices=_RR),
+        "dwell": Spec("float", "s", "hold at the amplitude", ">=0", choices=_RR),
+        "fall": Spec("float", "s", "duration of the return", ">0", choices=_RR),
+        "radius": Spec("float", "m", "circle radius r_c", ">0", choices=("circumduction",)),
+        "rpm": Spec("float", "rev/min", "circling speed N", ">0", choices=("circumduction",)),
+    },
+    "sim": {
+        "t_end": Spec("float", "s", "simulated time", ">0"),
+        "save_dt": Spec("float", "s", "output sampling interval", ">0"),
+        "gravity": Spec("vec3", "m/s^2", "gravity vector", default=(0.0, 0.0, 0.0)),
+        "energy": Spec("bool", "", "integrate the energy ledger (work, heat) with the state",
+                       default=True),
+    },
+    "solver": {
+        "name": Spec("choice", "", "diffrax solver", default="kvaerno5",
+                     choices=("kvaerno3", "kvaerno4", "kvaerno5", "tsit5", "dopri5", "dopri8")),
+        "rtol": Spec("float", "-", "relative tolerance", ">0"),
+        "atol": Spec("float", "SI", "absolute tolerance", ">0"),
+        "max_steps": Spec("int", "-", "maximum number of solver steps", ">0"),
+        "pcoeff": Spec("float", "-", "PID controller proportional coefficient", ">=0",
+                       default=0.3),
+        "icoeff": Spec("float", "-", "PID controller integral coefficient", ">0",
+                       default=0.3),
+    },
+}
+# Values kept unused by the other trajectory kinds (they still live in `Path`).
+_PATH_FILLER = {"amplitude": 0.0, "rise": 1.0, "dwell": 0.0, "fall": 1.0, "radius": 1.0, "rpm": 1.0}
+_MIN_TENDON = 1e-9  # [m] an origin closer than this to its insertion is degenerate
+
+
+def _number(key: str, v: Any, spec: Spec) -> float:
+    if isinstance(v, bool) or not isinstance(v, int | float):
+        raise ConfigError(f"{key}: expected a number, got {type(v).__name__} {v!r}")
+    v = float(v)
+    if not math.isfinite(v):
+        raise ConfigError(f"{key}: must be finite, got {v}")
+    if spec.check == ">0" and not v > 0:
+        raise ConfigError(f"{key}: must be > 0, got {v}")
+    if spec.check == ">=0" and not v >= 0:
+        raise ConfigError(f"{key}: must be >= 0, got {v}")
+    return v
+
+
+def _vector(key: str, v: Any, spec: Spec) -> list[float]:
+    if not isinstance(v, list | tuple) or len(v) != 3:
+        raise ConfigError(f"{key}: expected 3 numbers [x, y, z], got {v!r}")
+    return [_number(f"{key}[{i}]", x, spec) for i, x in enumerate(v)]
+
+
+def _value(key: str, v: Any, spec: Spec) -> Any:
+    if spec.kind == "float":
+        return _number(key, v, spec)
+    if spec.kind == "vec3":
+        return _vector(key, v, spec)
+    if spec.kind == "points":
+        if not isinstance(v, list | tuple) or not v:
+            raise ConfigError(f"{key}: expected a non-empty list of [x, y, z] points, got {v!r}")
+        return [_vector(f"{key}[{i}]", p, spec) for i, p in enumerate(v)]
+    if spec.kind == "int":
+        if isinstance(v, bool) or not isinstance(v, int):
+            raise ConfigError(f"{key}: expected an integer, got {type(v).__name__} {v!r}")
+        if spec.check == ">0" and v <= 0:
+            raise ConfigError(f"{key}: must be > 0, got {v}")
+        return v
+    if spec.kind == "bool":
+        if not isinstance(v, bool):
+            raise ConfigError(f"{key}: expected true or false, got {v!r}")
+        return v
+    if spec.kind == "choice":
+        if not isinstance(v, str) or v not in spec.choices:
+            raise ConfigError(f"{key}: expected one of {', '.join(spec.choices)}; got {v!r}")
+        return v
+    raise AssertionError(spec.kind)
+
+
+def validate(raw: Mapping[str, Any]) -> dict[str, dict[str, Any]]:
+    """Check a nested dict against `SCHEMA`; return it with defaults filled in."""
+    for section in raw:
+        if section not in SCHEMA:
+            raise ConfigError(f"{section}: unknown section; expected one of {', '.join(SCHEMA)}")
+    kind = raw.get("trajectory", {}).get("kind") if isinstance(raw.get("trajectory"), dict) else None
+    out: dict[str, dict[str, Any]] = {}
+    for section, specs in SCHEMA.items():
+        given = raw.get(section, {})
+        if not isinstance(given, Mapping):
+            raise ConfigError(f"{section}: expected a table [{section}], got {given!r}")
+        for key in given:
+            if key not in specs:
+                raise ConfigError(f"{section}.{key}: unknown key; expected one of {', '.join(specs)}")
+        vals = {}
+        for key, spec in specs.items():
+            name = f"{section}.{key}"
+            only_for = spec.choices if spec.kind != "choice" else ()
+            if only_for and kind in KINDS and kind not in only_for:
+                if key in given:
+                    raise ConfigError(f"{name}: not used by trajectory.kind = {kind!r}")
+                continue
+            if key in given:
+                vals[key] = _value(name, given[key], spec)
+            elif spec.default is not None:
+                vals[key] = spec.default
+            else:
+                raise ConfigError(f"{name}: missing (required)")
+        out[section] = vals
+    _cross_checks(out)
+    return out
+
+
+def _cross_checks(c: dict) -> None:
+    ins, org = np.array(c["mtu"]["insertions"]), np.array(c["mtu"]["origins"])
+    if ins.shape != org.shape:
+        raise ConfigError(
+            f"mtu.origins: {len(org)} origins for {len(ins)} insertions; need one per MTU"
+        )
+    for i, (p, h) in enumerate(zip(ins, org)):
+        if np.linalg.norm(h - p) < _MIN_TENDON:  # body frame = {0} at t = 0
+            raise ConfigError(f"mtu.origins[{i}]: coincides with mtu.insertions[{i}] (zero-length tendon)")
+    sim = c["sim"]
+    if sim["save_dt"] > sim["t_end"]:
+        raise ConfigError(f"sim.save_dt: must be <= sim.t_end = {sim['t_end']}, got {sim['save_dt']}")
+    ratio = sim["t_end"] / sim["save_dt"]
+    if abs(ratio - round(ratio)) > 1e-9 * ratio:
+        raise ConfigError(f"sim.save_dt: must divide sim.t_end = {sim['t_end']} evenly, got {sim['save_dt']}")
+
+
+def parse_override(text: str) -> tuple[str, Any]:
+    """'section.key=value' with a TOML value (bare words are strings)."""
+    key, sep, value = text.partition("=")
+    key = key.strip()
+    if not sep or key.count(".") != 1:
+        raise ConfigError(f"--set {text!r}: expected section.key=value")
+    try:
+        return key, tomllib.loads(f"v = {value}")["v"]
+    except tomllib.TOMLDecodeError:
+        return key, value.strip()
+
+
+def apply_overrides(raw: dict, overrides: Mapping[str, Any] | Iterable[str] | None) -> dict:
+    """Copy of `raw` with 'section.key' -> value overrides applied (not yet validated)."""
+    raw = {k: dict(v) if isinstance(v, Mapping) else v for k, v in raw.items()}
+    if overrides is None:
+        return raw
+    items = overrides.items() if isinstance(overrides, Mapping) else map(parse_override, overrides)
+    for key, value in items:
+        section, _, name = key.partition(".")
+        if section not in SCHEMA:
+            raise ConfigError(f"{key}: unknown section {section!r}; expected one of {', '.join(SCHEMA)}")
+        if name not in SCHEMA[section]:
+            raise ConfigError(f"{key}: unknown key; expected one of {', '.join(SCHEMA[section])}")
+        raw.setdefault(section, {})[name] = value
+    return raw
+
+
+def read_toml(path: str | os.PathLike) -> dict:
+    try:
+        with open(path, "rb") as f:
+            return tomllib.load(f)
+    except FileNotFoundError:
+        raise ConfigError(f"{path}: no such config file") from None
+    except IsADirectoryError:
+        raise ConfigError(f"{path}: is a directory, not a config file") from None
+    except tomllib.TOMLDecodeError as e:
+        raise ConfigError(f"{path}: invalid TOML: {e}") from None
+
+
+def from_dict(raw: Mapping[str, Any]) -> Config:
+    """Validated nested dict -> `Config` (float64 leaves, static options)."""
+    c = validate(raw)
+    f = lambda x: jnp.asarray(x, dtype=jnp.float64)  # noqa: E731
+    ph, jt, dr, ct, mu, tr, sim, so = (c[s] for s in SCHEMA)
+    path = {**_PATH_FILLER, **tr}
+    params = Params(
+        phalange=Phalange(f(ph["length"]), f(ph["radius"]), f(ph["mass"])),
+        joint=Joint(f(jt["kt"]), f(jt["rt"]), f(jt["kr"]), f(jt["rr"])),
+        drive=Drive(f(dr["kd"]), f(dr["rd"])),
+        controller=Controller(f(ct["kp"]), f(ct["rd"]), f(ct["pretension"])),
+        mtu=MTU(
+            *(f(mu[k]) for k in ("kse", "rde", "pe_a", "pe_b", "rest_length", "free_mass")),
+            insertions=f(mu["insertions"]),
+            origins=f(mu["origins"]),
+        ),
+        path=Path(
+            kind=path["kind"],
+            **{k: f(path[k]) for k in ("amplitude", "t_start", "rise", "dwell", "fall", "radius", "rpm")},
+        ),
+        gravity=f(sim["gravity"]),
+    )
+    options = Options(
+        t_end=sim["t_end"],
+        save_dt=sim["save_dt"],
+        solver=so["name"],
+        rtol=so["rtol"],
+        atol=so["atol"],
+        max_steps=so["max_steps"],
+        pcoeff=so["pcoeff"],
+        icoeff=so["icoeff"],
+        energy=sim["energy"],
+    )
+    return Config(params, options)
+
+
+def load_config(
+    path: str | os.PathLike, overrides: Mapping[str, Any] | Iterable[str] | None = None
+) -> Config:
+    """Read a TOML config, apply 'section.key' overrides, validate, build a `Config`.
+
+    >>> cfg = load_config("configs/flexion.toml", {"controller.kp": 1e4})
+    """
+    return from_dict(apply_overrides(read_toml(path), overrides))
+
+
+def to_dict(config: Config) -> dict[str, dict[str, Any]]:
+    """`Config` -> nested dict in the TOML layout (inverse of `from_dict`)."""
+    p, o = config.params, config.options
+    py = lambda x: np.asarray(x).tolist()  # noqa: E731
+    kind = p.path.kind
+    traj = {"kind": kind, "t_start": py(p.path.t_start)}
+    for key, spec in SCHEMA["trajectory"].items():
+        if spec.kind != "choice" and key != "t_start" and kind in spec.choices:
+            traj[key] = py(getattr(p.path, key))
+    return {
+        "phalange": {k: py(getattr(p.phalange, k)) for k in SCHEMA["phalange"]},
+        "joint": {k: py(getattr(p.joint, k)) for k in SCHEMA["joint"]},
+        "drive": {k: py(getattr(p.drive, k)) for k in SCHEMA["drive"]},
+        "controller": {k: py(getattr(p.controller, k)) for k in SCHEMA["controller"]},
+        "mtu": {k: py(getattr(p.mtu, k)) for k in SCHEMA["mtu"]},
+        "trajectory": traj,
+        "sim": {"t_end": o.t_end, "save_dt": o.save_dt, "gravity": py(p.gravity), "energy": o.energy},
+        "solver": {
+            "name": o.solver, "rtol": o.rtol, "atol": o.atol, "max_steps": o.max_steps,
+            "pcoeff": o.pcoeff, "icoeff": o.icoeff,
+        },
+    }
+
+
+def _toml_value(v: Any) -> str:
+    if isinstance(v, str):
+        return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, int):
+        return str(v)
+    if isinstance(v, float):
+        return repr(v)
+    if isinstance(v, list | tuple):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    raise TypeError(type(v))
+
+
+def dumps(config: Config, header: str = "") -> str:
+    """A complete, commented TOML text for `config` (loads back to the same values)."""
+    lines = [f"# {line}" for line in header.splitlines()]
+    for section, values in to_dict(config).items():
+        lines += ["", f"[{section}]"]
+        for key, value in values.items():
+            spec = SCHEMA[section][key]
+            unit = f" [{spec.unit}]" if spec.unit else ""
+            if spec.kind == "points":  # one point per line
+                lines.append(f"{key} = [  # {spec.doc}{unit}")
+                lines += [f"    {_toml_value(v)},  # MTU {i + 1}" for i, v in enumerate(value)]
+                lines.append("]")
+            else:
+                lines.append(f"{key} = {_toml_value(value)}  # {spec.doc}{unit}")
+    return "\n".join(lines).lstrip("\n") + "\n"
+
+
+# ------------------------------------------------------------------ parameter paths
+_SECTION_FIELD = {"trajectory": "path"}
+TRACED = tuple(
+    f"{s}.{k}"
+    for s, specs in SCHEMA.items()
+    if s not in ("solver",)
+    for k, spec in specs.items()
+    if spec.kind in ("float", "vec3", "points") and (s, k) not in (("sim", "t_end"), ("sim", "save_dt"))
+)
+
+
+def _getter(path: str):
+    if path not in TRACED:
+        raise ConfigError(
+            f"{path}: not a traced parameter; expected one of {', '.join(TRACED)}"
+        )
+    section, key = path.split(".")
+    if (section, key) == ("sim", "gravity"):
+        return lambda p: p.gravity
+    field = _SECTION_FIELD.get(section, section)
+    return lambda p: getattr(getattr(p, field), key)
+
+
+def get_param(params: Params, path: str):
+    """The traced leaf named by a dotted config path, e.g. 'controller.kp'."""
+    return _getter(path)(params)
+
+
+def set_param(params: Params, path: str, value) -> Params:
+    """`params` with the leaf at dotted `path` replaced (keeps dtype/shape)."""
+    get = _getter(path)
+    old = get(params)
+    new = jnp.broadcast_to(jnp.asarray(value, dtype=old.dtype), old.shape)
+    return eqx.tree_at(get, params, new)

@@ -1,0 +1,200 @@
+"""Matplotlib analogues of the paper's figures for one simulated case (Figs. 6-21)."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+from matplotlib.animation import FuncAnimation, PillowWriter  # noqa: E402
+
+MM = 1e3
+_AXES = "xyz"
+
+
+def _np(traj):
+    import jax
+
+    return jax.tree_util.tree_map(np.asarray, traj)
+
+
+def _save(fig, path: Path) -> None:
+    fig.savefig(path, dpi=110, bbox_inches="tight")
+    plt.close(fig)
+
+
+def desired_angle(traj, path: Path, kind: str) -> None:
+    """Figs. 6 / 12 / 17: the commanded angle."""
+    fig, ax = plt.subplots(figsize=(6, 3.2))
+    ax.plot(traj.t, np.degrees(traj.desired_angle))
+    label = {"circumduction": r"$\theta_c$"}.get(kind, r"$\theta_d$")
+    ax.set(xlabel="t [s]", ylabel=f"{label} [deg]", title=f"Desired angle ({kind})")
+    ax.grid(alpha=0.3)
+    _save(fig, path)
+
+
+def _draw_pose(ax, traj, i, n_mtu, alpha=1.0, tendons=True):
+    for name, style in (("virtual", "--"), ("real", "-")):
+        com, tip = getattr(traj, f"{name}_com")[i], getattr(traj, f"{name}_tip")[i]
+        base = 2 * com - tip
+        seg = np.stack([base, tip]) * MM
+        ax.plot(seg[:, 0], seg[:, 2], seg[:, 1], style, lw=3 if name == "real" else 1.5,
+                color="C0" if name == "real" else "C1", alpha=alpha)
+    if tendons:
+        for k in range(n_mtu):
+            seg = np.stack([traj.origins[k], traj.insertion[i, k]]) * MM
+            ax.plot(seg[:, 0], seg[:, 2], seg[:, 1], color=f"C{k + 2}", lw=0.8, alpha=alpha)
+
+
+def _setup_3d(ax):
+    ax.set(xlabel="X0 [mm]", ylabel="Z0 [mm]", zlabel="Y0 [mm]")
+    ax.set_xlim(-30, 30)
+    ax.set_ylim(-30, 30)
+    ax.set_zlim(0, 45)
+
+
+def postures(traj, path: Path, kind: str, n_poses: int = 7) -> None:
+    """Figs. 7 / 13 / 18: postures of both phalanges in 3-D, with the tendons."""
+    idx = np.linspace(0, len(traj.t) - 1, n_poses).astype(int)
+    fig = plt.figure(figsize=(11, 5))
+    ax = fig.add_subplot(1, 2, 1, projection="3d")
+    n_mtu = traj.q_se.shape[1]
+    for j, i in enumerate(idx):
+        _draw_pose(ax, traj, i, n_mtu, alpha=0.35 + 0.65 * j / max(len(idx) - 1, 1))
+    tip = traj.desired_tip * MM
+    ax.plot(tip[:, 0], tip[:, 2], tip[:, 1], ":", color="k", lw=1, label="desired tip path")
+    _setup_3d(ax)
+    ax.set_title("Postures: real (solid), virtual (dashed), tendons")
+    ax.legend(loc="upper left", fontsize=8)
+    # The plane of the motion: radial view (flexion, Fig. 5), volar view (adduction,
+    # Fig. 11), distal view (circumduction, Fig. 18).
+    (i, j), view = {"flexion": ((0, 1), "radial"), "adduction": ((2, 1), "volar")}.get(
+        kind, ((0, 2), "distal")
+    )
+    ax2 = fig.add_subplot(1, 2, 2)
+    for name, style in (("virtual_tip", "--"), ("real_tip", "-"), ("desired_tip", ":")):
+        p = getattr(traj, name) * MM
+        ax2.plot(p[:, i], p[:, j], style, label=name.replace("_", " "))
+    ax2.set(xlabel=f"{'XYZ'[i]}0 [mm]", ylabel=f"{'XYZ'[j]}0 [mm]", aspect="equal",
+            title=f"Tip paths, {view} view")
+    ax2.legend(fontsize=8)
+    ax2.grid(alpha=0.3)
+    _save(fig, path)
+
+
+def com(traj, path: Path) -> None:
+    """Figs. 8 / 14 / 19: COM of the virtual and the real phalange."""
+    fig, axes = plt.subplots(3, 1, figsize=(7, 6), sharex=True)
+    for k, ax in enumerate(axes):
+        ax.plot(traj.t, traj.virtual_com[:, k] * MM, "--", label="virtual")
+        ax.plot(traj.t, traj.real_com[:, k] * MM, "-", lw=1, label="real")
+        ax.set_ylabel(f"{_AXES[k]}_C [mm]")
+        ax.grid(alpha=0.3)
+    axes[0].legend()
+    axes[0].set_title("Centre of mass")
+    axes[-1].set_xlabel("t [s]")
+    _save(fig, path)
+
+
+def _per_mtu(axes_col, t, rows, mtus):
+    for ax, (data, label) in zip(axes_col, rows):
+        for k in mtus:
+            ax.plot(t, data[:, k], label=f"MTU {k + 1}")
+        ax.set_ylabel(label)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7)
+
+
+def _split(n):
+    half = (n + 1) // 2
+    return [range(0, half), range(half, n)]
+
+
+def mtc_se(traj, path: Path) -> None:
+    """Figs. 9 / 15 / 20: MTC forces, SE extensions and SE forces (MTUs in two columns)."""
+    n = traj.q_se.shape[1]
+    fig, axes = plt.subplots(3, 2, figsize=(11, 7.5), sharex=True)
+    rows = [(traj.f_cf, "F_CF [N]"), (traj.q_se * 1e6, "q_SE [um]"), (traj.f_se, "F_SE [N]")]
+    for col, mtus in enumerate(_split(n)):
+        _per_mtu(axes[:, col], traj.t, rows, mtus)
+        axes[-1, col].set_xlabel("t [s]")
+    fig.suptitle("MTC forces, SE extensions, SE forces on the phalange")
+    _save(fig, path)
+
+
+def pe(traj, path: Path) -> None:
+    """Figs. 10 / 16 / 21: PE extensions and PE forces."""
+    n = traj.q_se.shape[1]
+    fig, axes = plt.subplots(2, 2, figsize=(11, 5.5), sharex=True)
+    rows = [(traj.q_pe * MM, "q_PE [mm]"), (traj.f_pe, "F_PE [N]")]
+    for col, mtus in enumerate(_split(n)):
+        _per_mtu(axes[:, col], traj.t, rows, mtus)
+        axes[-1, col].set_xlabel("t [s]")
+    fig.suptitle("PE extensions and forces")
+    _save(fig, path)
+
+
+def energy(traj, path: Path) -> None:
+    """Energy accounts: work in, stored, dissipated, and the balance residual."""
+    e = traj.energy
+    tot = lambda d: sum(v.reshape(len(traj.t), -1).sum(1) for v in d.values())  # noqa: E731
+    stored = tot(e.stored)
+    fig, axes = plt.subplots(2, 1, figsize=(7, 5.5), sharex=True)
+    axes[0].plot(traj.t, tot(e.input) * 1e3, label="work in (drive + MTCs)")
+    axes[0].plot(traj.t, (stored - stored[0]) * 1e3, label="stored - stored(0)")
+    axes[0].plot(traj.t, tot(e.dissipated) * 1e3, label="dissipated")
+    axes[0].set_ylabel("energy [mJ]")
+    axes[0].legend(fontsize=8)
+    axes[1].plot(traj.t, e.residual * 1e3)
+    axes[1].set(ylabel="residual [mJ]", xlabel="t [s]")
+    for ax in axes:
+        ax.grid(alpha=0.3)
+    axes[0].set_title("Energy balance")
+    _save(fig, path)
+
+
+def animation(traj, path: Path, frames: int = 60) -> None:
+    """GIF of both phalanges and the tendons over the run."""
+    idx = np.linspace(0, len(traj.t) - 1, frames).astype(int)
+    fig = plt.figure(figsize=(5, 5))
+    ax = fig.add_subplot(projection="3d")
+    n_mtu = traj.q_se.shape[1]
+
+    def draw(j):
+        ax.cla()
+        _setup_3d(ax)
+        _draw_pose(ax, traj, idx[j], n_mtu)
+        ax.set_title(f"t = {traj.t[idx[j]]:.1f} s")
+
+    anim = FuncAnimation(fig, draw, frames=len(idx))
+    anim.save(path, writer=PillowWriter(fps=12))
+    plt.close(fig)
+
+
+def write_all(
+    traj, out: str | os.PathLike, kind: str, gif: bool = True, progress: bool = False
+) -> list[str]:
+    """Write every figure of a case into `out`; returns the file names."""
+    from tqdm import tqdm
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    traj = _np(traj)
+    names = {
+        "desired_angle.png": lambda p: desired_angle(traj, p, kind),
+        "postures.png": lambda p: postures(traj, p, kind),
+        "com.png": lambda p: com(traj, p),
+        "mtc_se.png": lambda p: mtc_se(traj, p),
+        "pe.png": lambda p: pe(traj, p),
+    }
+    if traj.energy is not None:
+        names["energy.png"] = lambda p: energy(traj, p)
+    if gif:
+        names["animation.gif"] = lambda p: animation(traj, p)
+    for name in tqdm(names, desc="figures", disable=not progress, leave=False):
+        names[name](out / name)
+    return list(names)
