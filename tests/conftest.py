@@ -1,0 +1,42 @@
+"""Shared fixtures: float64, strict warnings, cached simulations and reference runs."""
+
+from __future__ import annotations
+
+import functools
+import pathlib
+
+import jax
+import numpy as np
+import pytest
+
+import jaxphal as jp
+
+jax.config.update("jax_enable_x64", True)
+
+ROOT = pathlib.Path(__file__).resolve().parent.parent
+CONFIGS = ROOT / "configs"
+CASES = ("flexion", "adduction", "circumduction")
+
+
+def config_path(case: str) -> pathlib.Path:
+    return CONFIGS / f"{case}.toml"
+
+
+@functools.cache
+def simulated(case: str, **overrides):
+    """jaxphal trajectory of a shipped case (NumPy leaves), cached per session."""
+    traj = jp.simulate(jp.load_config(config_path(case), overrides or None))
+    return jax.tree_util.tree_map(np.asarray, traj)
+
+
+@functools.cache
+def referenced(case: str):
+    """The independent NumPy/SciPy reference of a shipped case, cached per session."""
+    from reference import load, simulate
+
+    return simulate(load(config_path(case)), rtol=1e-9, atol=1e-11, method="LSODA")
+
+
+@pytest.fixture(params=CASES)
+def case(request):
+    return request.param

@@ -1,0 +1,161 @@
+"""CLI and config validation: clear one-line errors, atomic outputs, the documented files."""
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+import jaxphal as jp
+from conftest import config_path
+from jaxphal._cli import main
+
+FLEX = str(config_path("flexion"))
+FLEX_TEXT = config_path("flexion").read_text()
+
+
+def _run(capsys, *argv):
+    code = main(list(argv))
+    err = capsys.readouterr().err
+    return code, err
+
+
+def _one_line_error(err: str, must_contain: str):
+    lines = err.strip().splitlines()
+    assert len(lines) == 1, err
+    assert lines[0].startswith("jaxphal: error: ")
+    assert must_contain in lines[0], lines[0]
+    assert "Traceback" not in err
+
+
+BAD_SETS = [
+    ("controller.kq=1", "controller.kq"),  # unknown key
+    ("control.kp=1", "control.kp"),  # unknown section
+    ('controller.kp="fast"', "controller.kp"),  # wrong type
+    ("controller.kp=true", "controller.kp"),
+    ("controller.kp=inf", "controller.kp"),  # non-finite
+    ("controller.kp=nan", "controller.kp"),
+    ("controller.kp=-1.0", "controller.kp"),
+    ("phalange.mass=0.0", "phalange.mass"),  # non-positive mass, length, stiffness
+    ("phalange.length=-0.04", "phalange.length"),
+    ("mtu.kse=0", "mtu.kse"),
+    ("mtu.free_mass=0", "mtu.free_mass"),
+    ("joint.kt=[1e5, -1.0, 1e5]", "joint.kt[1]"),
+    ("solver.rtol=0", "solver.rtol"),  # tolerances
+    ("solver.atol=-1e-9", "solver.atol"),
+    ("solver.max_steps=1.5", "solver.max_steps"),
+    ('solver.name="euler"', "solver.name"),
+    ("joint.kr=[100.0, 100.0]", "joint.kr"),  # wrong number of coordinates
+    ("mtu.insertions=[[0.0, 0.01]]", "mtu.insertions[0]"),
+    ("mtu.origins=[[0.0, 0.0, 0.0]]", "mtu.origins"),  # count mismatch
+    ("mtu.insertions=[]", "mtu.insertions"),
+    ('trajectory.kind="wiggle"', "trajectory.kind"),
+    ("trajectory.radius=0.01", "trajectory.radius"),  # not used by flexion
+    ("trajectory.rise=0", "trajectory.rise"),
+    ("sim.save_dt=0.7", "sim.save_dt"),  # does not divide t_end
+    ("sim.t_end=0", "sim.t_end"),
+    ("controller", "--set"),  # malformed override
+]
+
+
+@pytest.mark.parametrize("override, key", BAD_SETS)
+def test_bad_value_gets_one_line_error(capsys, tmp_path, override, key):
+    out = tmp_path / "out"
+    code, err = _run(capsys, "simulate", FLEX, "--out", str(out), "--set", override, "-q")
+    assert code == 2
+    _one_line_error(err, key)
+    assert not out.exists()
+
+
+def test_origin_at_insertion_is_rejected(capsys, tmp_path):
+    ins = "[[0.001, 0.0, 0.001], [0.0, 0.01, 0.005]]"
+    org = "[[0.001, 0.0, 0.001], [0.0, 0.0, 0.02]]"
+    code, err = _run(capsys, "simulate", FLEX, "--set", f"mtu.insertions={ins}",
+                     "--set", f"mtu.origins={org}", "--out", str(tmp_path / "o"), "-q")
+    assert code == 2
+    _one_line_error(err, "mtu.origins[0]")
+
+
+@pytest.mark.parametrize(
+    "text, key",
+    [
+        ("[phalange]\nlength = 0.04\n[nonsense]\nx = 1\n", "nonsense"),
+        ("[phalange\nlength = 0.04\n", "invalid TOML"),
+        (FLEX_TEXT.replace("kp = 6700.0", "kpp = 6700.0"), "controller.kpp"),
+        (FLEX_TEXT.replace("rd = 20.0", ""), "controller.rd"),  # missing
+    ],
+)
+def test_bad_file_gets_one_line_error(capsys, tmp_path, text, key):
+    cfg = tmp_path / "bad.toml"
+    cfg.write_text(text)
+    code, err = _run(capsys, "simulate", str(cfg), "--out", str(tmp_path / "o"), "-q")
+    assert code == 2
+    _one_line_error(err, key)
+
+
+def test_missing_config_file(capsys, tmp_path):
+    code, err = _run(capsys, "simulate", str(tmp_path / "nope.toml"), "-q")
+    assert code == 2
+    _one_line_error(err, "nope.toml")
+
+
+def test_failed_solve_leaves_no_output(capsys, tmp_path):
+    out = tmp_path / "out"
+    code, err = _run(capsys, "simulate", FLEX, "--set", "solver.max_steps=20", "--out", str(out), "-q")
+    assert code == 1
+    _one_line_error(err, "maximum number of solver steps")
+    assert not out.exists() and list(tmp_path.iterdir()) == []
+
+
+def test_failed_solve_raises_not_nan():
+    cfg = jp.load_config(FLEX, {"solver.max_steps": 20})
+    with pytest.raises(jp.SimulationError, match="maximum number of solver steps"):
+        jp.simulate(cfg)
+    traj = jp.simulate(cfg, throw=False)
+    assert jp.RESULTS.max_steps_reached == traj.stats.result
+    assert not np.isnan(np.asarray(traj.real_com)).any()  # unreached samples are inf, flagged
+
+
+def test_simulate_writes_documented_outputs(tmp_path):
+    out = tmp_path / "flex"
+    assert main(["simulate", FLEX, "--out", str(out), "-q", "--set", "sim.t_end=20.0"]) == 0
+    head = (out / "trajectory.csv").read_text().splitlines()[0].split(",")
+    required = ["t"]
+    for name in ("real_com", "virtual_com", "real_tip", "virtual_tip"):
+        required += [f"{name}_{a}" for a in "xyz"]
+    for name in ("q_se", "q_pe", "f_se", "f_pe", "f_cf", "eps"):
+        required += [f"{name}_{i}" for i in range(1, 5)]
+    assert head[: len(required)] == required
+    data = np.loadtxt(out / "trajectory.csv", delimiter=",", skiprows=1)
+    assert data.shape[0] == 201 and np.allclose(data[:, 0], np.linspace(0, 20, 201))
+    assert np.isfinite(data).all()
+    summary = json.loads((out / "summary.json").read_text())
+    for key in ("tracking_rms_mm", "tip_rms_mm", "f_se_peak_n", "f_se_min_n", "solver",
+                "compile_s", "run_s", "versions", "energy_residual_relative"):
+        assert key in summary
+    assert summary["solver"]["steps"] == summary["solver"]["accepted"] + summary["solver"]["rejected"]
+    figures = {p.name for p in (out / "figures").iterdir()}
+    assert {"desired_angle.png", "postures.png", "com.png", "mtc_se.png", "pe.png",
+            "animation.gif"} <= figures
+    assert not [p for p in tmp_path.rglob("*") if p.name.endswith(".tmp")]
+
+
+def test_help_and_no_traceback_in_a_real_process(tmp_path):
+    for argv in (["--help"], ["simulate", "--help"], ["bench", "--help"]):
+        r = subprocess.run([sys.executable, "-m", "jaxphal", *argv], capture_output=True, text=True)
+        assert r.returncode == 0 and "usage: jaxphal" in r.stdout
+    r = subprocess.run([sys.executable, "-m", "jaxphal", "simulate", FLEX, "--set", "mtu.kse=0"],
+                       capture_output=True, text=True)
+    assert r.returncode == 2 and r.stderr.strip() == "jaxphal: error: mtu.kse: must be > 0, got 0.0"
+
+
+def test_config_round_trip(tmp_path):
+    for case in ("flexion", "adduction", "circumduction"):
+        cfg = jp.load_config(config_path(case))
+        (tmp_path / "c.toml").write_text(jp.dumps(cfg))
+        again = jp.load_config(tmp_path / "c.toml")
+        assert again.options == cfg.options
+        for a, b in zip(*(np.asarray(x) for x in (cfg.params.mtu.insertions, again.params.mtu.insertions))):
+            assert np.array_equal(a, b)
+        assert jp.to_dict(again) == jp.to_dict(cfg)
