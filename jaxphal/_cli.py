@@ -173,6 +173,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--config", default="configs/flexion.toml", help="case to time")
     p.add_argument("--repeats", type=int, default=5, help="warm runs to take the best of")
     p.add_argument("--skip-reference", action="store_true", help="do not run the SciPy reference")
+    p.add_argument("--only", metavar="SECTIONS", help="comma-separated sections (default: all)")
+    p.add_argument("--json", metavar="FILE", help="also write the numbers as JSON")
     p.set_defaults(func=cmd_bench)
     return parser
 

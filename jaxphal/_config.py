@@ -87,6 +87,9 @@ SCHEMA: dict[str, dict[str, Spec]] = {
     "solver": {
         "name": Spec("choice", "", "diffrax solver", default="kvaerno5",
                      choices=("kvaerno3", "kvaerno4", "kvaerno5", "tsit5", "dopri5", "dopri8")),
+        "root_finder": Spec("choice", "", "stage solves of implicit solvers: newton = "
+                            "Jacobian every iteration (robust), chord = once per stage (cheaper)",
+                            default="newton", choices=("newton", "chord")),
         "rtol": Spec("float", "-", "relative tolerance", ">0"),
         "atol": Spec("float", "SI", "absolute tolerance", ">0"),
         "max_steps": Spec("int", "-", "maximum number of solver steps", ">0"),
@@ -262,6 +265,7 @@ def from_dict(raw: Mapping[str, Any]) -> Config:
         t_end=sim["t_end"],
         save_dt=sim["save_dt"],
         solver=so["name"],
+        root_finder=so["root_finder"],
         rtol=so["rtol"],
         atol=so["atol"],
         max_steps=so["max_steps"],
@@ -300,7 +304,7 @@ def to_dict(config: Config) -> dict[str, dict[str, Any]]:
         "trajectory": traj,
         "sim": {"t_end": o.t_end, "save_dt": o.save_dt, "gravity": py(p.gravity), "energy": o.energy},
         "solver": {
-            "name": o.solver, "rtol": o.rtol, "atol": o.atol, "max_steps": o.max_steps,
+            "name": o.solver, "root_finder": o.root_finder, "rtol": o.rtol, "atol": o.atol, "max_steps": o.max_steps,
             "pcoeff": o.pcoeff, "icoeff": o.icoeff,
         },
     }

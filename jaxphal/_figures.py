@@ -60,8 +60,9 @@ def _setup_3d(ax):
 def postures(traj, path: Path, kind: str, n_poses: int = 7) -> None:
     """Figs. 7 / 13 / 18: postures of both phalanges in 3-D, with the tendons."""
     idx = np.linspace(0, len(traj.t) - 1, n_poses).astype(int)
-    fig = plt.figure(figsize=(11, 5))
+    fig = plt.figure(figsize=(12, 5))
     ax = fig.add_subplot(1, 2, 1, projection="3d")
+    fig.subplots_adjust(wspace=0.3)
     n_mtu = traj.q_se.shape[1]
     for j, i in enumerate(idx):
         _draw_pose(ax, traj, i, n_mtu, alpha=0.35 + 0.65 * j / max(len(idx) - 1, 1))

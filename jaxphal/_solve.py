@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import diffrax as dfx
+from diffrax._solver.runge_kutta import CalculateJacobian  # pinned diffrax range
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -78,19 +79,35 @@ class Trajectory(eqx.Module):
     state: State  # the raw solver states on the grid
 
 
+ROOT_FINDERS = ("newton", "chord")
+
+
 def _solver(options: Options):
+    """The diffrax solver; implicit ones get the root finder `options.root_finder`:
+
+    - "newton": full Newton, Jacobian at every iteration. Robust: with the Jacobian
+      frozen the stage solves diverge for circumduction, where the tip drive keeps the
+      virtual phalange under ~5 N tension (chord then needs ~3x the steps).
+    - "chord": Jacobian once per stage, then chord iterations; about half the cost of
+      "newton" per step for flexion and adduction, with ~10% more steps.
+    diffrax's own default (one Jacobian per step, kappa = 0.01) rejected most large
+    steps here for non-convergence.
+    """
     try:
         cls = SOLVERS[options.solver]
     except KeyError:
         raise ValueError(
             f"solver.name: unknown solver {options.solver!r}; expected one of {sorted(SOLVERS)}"
         ) from None
-    if issubclass(cls, dfx.AbstractImplicitSolver):
-        # Full Newton, not diffrax's default chord iteration: with the Jacobian frozen
-        # over a step the stage solves diverge for circumduction (the tip drive keeps
-        # the virtual phalange under ~5 N tension), costing ~10x more steps.
-        return cls(root_finder=optx.Newton(options.rtol, options.atol, optx.rms_norm))
-    return cls()
+    if not issubclass(cls, dfx.AbstractImplicitSolver):
+        return cls()
+    tol = (options.rtol, options.atol, optx.rms_norm)
+    if options.root_finder == "newton":
+        return cls(root_finder=optx.Newton(*tol))
+    if options.root_finder == "chord":
+        per_stage = type(f"{cls.__name__}PerStage", (cls,), {"calculate_jacobian": CalculateJacobian.every_stage})
+        return per_stage(root_finder=dfx.VeryChord(*tol, kappa=0.5))
+    raise ValueError(f"solver.root_finder: unknown {options.root_finder!r}; expected {ROOT_FINDERS}")
 
 
 def solve(
