@@ -137,6 +137,88 @@ def cmd_simulate(args) -> int:
     return 0
 
 
+def _wrt(text: str) -> list[str]:
+    return [w.strip() for w in text.split(",") if w.strip()]
+
+
+def cmd_grad(args) -> int:
+    import json
+
+    from ._grad import Objective, value_and_grad
+
+    config = load_config(args.config, args.set)
+    objective = Objective.parse(args.loss)
+    t0 = time.perf_counter()
+    value, grads, mode, _ = value_and_grad(config, _wrt(args.wrt), objective, args.mode)
+    seconds = time.perf_counter() - t0
+    grad = {k: np.asarray(v).tolist() for k, v in grads.items()}
+    if not (np.isfinite(float(value)) and all(np.isfinite(np.asarray(v)).all() for v in grads.values())):
+        raise CLIError("non-finite loss or gradient (the solve failed at these parameters)",
+                       EXIT_FAILED)
+    print(json.dumps({"loss": float(value), "grad": grad, "mode": mode, "seconds": seconds,
+                      "objective": objective.label}))
+    return 0
+
+
+def cmd_tune(args) -> int:
+    import equinox as eqx
+    import jax.numpy as jnp
+
+    from ._grad import Objective, TuningStopped, tune
+
+    config = load_config(args.config, args.set)
+    if args.knots:
+        zeros = jnp.zeros((args.knots, 3))
+        config = eqx.tree_at(lambda c: c.params.command.offsets, config, zeros)
+    wrt = _wrt(args.wrt)
+    if "command.offsets" in wrt and config.params.command.offsets.shape[0] == 0:
+        raise CLIError("command.offsets: the config has no knots; add --knots K (e.g. 8)")
+    out = Path(args.out)
+    try:
+        info = tune(config, wrt, Objective.parse(args.loss), args.steps, out, lr=args.lr,
+                    mode=args.mode, progress=not args.quiet, source=args.config)
+    except TuningStopped as e:
+        raise CLIError(str(e), EXIT_FAILED) from None
+    if "best_config" in info:
+        _tip_comparison(config, info["best_config"], out / "tip_paths.png")
+    if not args.quiet:
+        print(f"objective {info['initial_loss']:.6g} -> {info['best_loss']:.6g} "
+              f"({100 * info['improvement']:.1f}% lower) in {info['steps_run']} steps -> {out}/")
+    return 0
+
+
+def _tip_comparison(before, after, path) -> None:
+    import jax
+
+    from ._figures import tip_paths
+    from ._solve import simulate
+
+    trajs = [jax.tree_util.tree_map(np.asarray, simulate(c)) for c in (before, after)]
+    tip_paths(trajs[0], trajs[1], path, before.params.path.kind)
+
+
+def cmd_sensitivity(args) -> int:
+    from ._figures import sensitivity_bars
+    from ._grad import SENSITIVITY_METRICS, sensitivities
+    from ._io import staged_dir, write_atomic
+
+    config = load_config(args.config, args.set)
+    rows, values = sensitivities(config)
+    out = Path(args.out) if args.out else Path("out") / f"{Path(args.config).stem}_sensitivity"
+    names = list(rows[0])
+    with staged_dir(out) as tmp:
+        lines = [",".join(names)] + [",".join(str(r[n]) for n in names) for r in rows]
+        write_atomic(tmp / "sensitivity.csv", "\n".join(lines) + "\n")
+        sensitivity_bars(rows, SENSITIVITY_METRICS, tmp / "sensitivity.png", values)
+    if not args.quiet:
+        for m in SENSITIVITY_METRICS:
+            top = sorted(rows, key=lambda r: -abs(r[f"elasticity_{m}"]))[:3]
+            print(f"{m} = {values[m]:.4g}: most sensitive to " + ", ".join(
+                f"{r['parameter']} ({r[f'elasticity_{m}']:+.3g})" for r in top))
+        print(f"-> {out}/")
+    return 0
+
+
 def cmd_bench(args) -> int:
     from ._bench import main as bench
 
@@ -164,6 +246,53 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-gif", action="store_true", help="skip the animation (the slowest figure)")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bars or summary line")
     p.set_defaults(func=cmd_simulate)
+
+    objective_help = ("objective: default (tracking_mse_mm2 + active_effort, each normalised "
+                      "at the start) or NAME[=WEIGHT],... from tracking_mse_mm2, tip_mse_mm2, "
+                      "effort, active_effort, peak_force, slack_penalty")
+    p = sub.add_parser(
+        "grad", help="objective and its gradient w.r.t. parameters, as JSON",
+        description="Print {loss, grad: {path: value}, mode, seconds} as one JSON object. "
+        "Gradients go through the adaptive implicit solve (forward or reverse mode).",
+    )
+    _add_config_args(p)
+    p.add_argument("--wrt", required=True, metavar="PATHS",
+                   help="comma-separated traced parameters, e.g. controller.kp,controller.rd")
+    p.add_argument("--loss", default="tracking_mse_mm2", help=objective_help)
+    p.add_argument("--mode", default="auto", choices=("auto", "forward", "reverse"),
+                   help="AD mode; auto = forward for <= 4 numbers, else reverse")
+    p.set_defaults(func=cmd_grad)
+
+    p = sub.add_parser(
+        "tune", help="gradient-tune parameters (optax Adam); writes history, best.toml, figure",
+        description="Tune parameters with Adam on log-parameters (positive ones) and "
+        "gradient clipping. DIR gets history.csv (every step), best.toml (a complete "
+        "config), summary.json, loss_curve.png and tip_paths.png. With --wrt "
+        "command.offsets it optimises the commanded tip path (trajectory optimisation).",
+    )
+    _add_config_args(p)
+    p.add_argument("--wrt", required=True, metavar="PATHS", help="comma-separated parameters")
+    p.add_argument("--steps", type=int, required=True, help="optimisation steps")
+    p.add_argument("--loss", default="default", help=objective_help)
+    p.add_argument("--lr", type=float, default=0.05,
+                   help="Adam learning rate (log-parameters: 0.05 = ~5%% per step)")
+    p.add_argument("--knots", type=int, default=0,
+                   help="start command.offsets at K zero knots (trajectory optimisation)")
+    p.add_argument("--mode", default="auto", choices=("auto", "forward", "reverse"))
+    p.add_argument("--out", required=True, metavar="DIR", help="output directory")
+    p.add_argument("-q", "--quiet", action="store_true")
+    p.set_defaults(func=cmd_tune)
+
+    p = sub.add_parser(
+        "sensitivity", help="normalised sensitivities of tracking, peak force and effort",
+        description="d log(metric) / d log(parameter) of tracking_mse_mm2, peak tendon force "
+        "and effort with respect to every physical and controller parameter (reverse mode). "
+        "Writes DIR/sensitivity.csv and DIR/sensitivity.png.",
+    )
+    _add_config_args(p)
+    p.add_argument("--out", metavar="DIR", help="default: out/<config>_sensitivity")
+    p.add_argument("-q", "--quiet", action="store_true")
+    p.set_defaults(func=cmd_sensitivity)
 
     p = sub.add_parser(
         "bench", help="time jaxphal against the SciPy reference, side by side",

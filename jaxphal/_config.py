@@ -17,7 +17,7 @@ import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
 
-from ._params import MTU, Config, Controller, Drive, Joint, Options, Params, Path, Phalange
+from ._params import MTU, Command, Config, Controller, Drive, Joint, Options, Params, Path, Phalange
 from ._paths import KINDS
 
 
@@ -84,6 +84,11 @@ SCHEMA: dict[str, dict[str, Spec]] = {
         "energy": Spec("bool", "", "integrate the energy ledger (work, heat) with the state",
                        default=True),
     },
+    "command": {
+        "offsets": Spec("points", "m", "offsets of the commanded tip path at uniform knots "
+                        "from trajectory.t_start to sim.t_end (trajectory optimisation)",
+                        default=()),
+    },
     "solver": {
         "name": Spec("choice", "", "diffrax solver", default="kvaerno5",
                      choices=("kvaerno3", "kvaerno4", "kvaerno5", "tsit5", "dopri5", "dopri8")),
@@ -129,7 +134,7 @@ def _value(key: str, v: Any, spec: Spec) -> Any:
     if spec.kind == "vec3":
         return _vector(key, v, spec)
     if spec.kind == "points":
-        if not isinstance(v, list | tuple) or not v:
+        if not isinstance(v, list | tuple) or (not v and spec.default is None):
             raise ConfigError(f"{key}: expected a non-empty list of [x, y, z] points, got {v!r}")
         return [_vector(f"{key}[{i}]", p, spec) for i, p in enumerate(v)]
     if spec.kind == "int":
@@ -243,7 +248,7 @@ def from_dict(raw: Mapping[str, Any]) -> Config:
     """Validated nested dict -> `Config` (float64 leaves, static options)."""
     c = validate(raw)
     f = lambda x: jnp.asarray(x, dtype=jnp.float64)  # noqa: E731
-    ph, jt, dr, ct, mu, tr, sim, so = (c[s] for s in SCHEMA)
+    ph, jt, dr, ct, mu, tr, sim, cmd, so = (c[s] for s in SCHEMA)
     path = {**_PATH_FILLER, **tr}
     params = Params(
         phalange=Phalange(f(ph["length"]), f(ph["radius"]), f(ph["mass"])),
@@ -260,6 +265,7 @@ def from_dict(raw: Mapping[str, Any]) -> Config:
             **{k: f(path[k]) for k in ("amplitude", "t_start", "rise", "dwell", "fall", "radius", "rpm")},
         ),
         gravity=f(sim["gravity"]),
+        command=Command(f(cmd["offsets"]).reshape(-1, 3), f(sim["t_end"])),
     )
     options = Options(
         t_end=sim["t_end"],
@@ -303,6 +309,7 @@ def to_dict(config: Config) -> dict[str, dict[str, Any]]:
         "mtu": {k: py(getattr(p.mtu, k)) for k in SCHEMA["mtu"]},
         "trajectory": traj,
         "sim": {"t_end": o.t_end, "save_dt": o.save_dt, "gravity": py(p.gravity), "energy": o.energy},
+        "command": {"offsets": py(p.command.offsets)},
         "solver": {
             "name": o.solver, "root_finder": o.root_finder, "rtol": o.rtol, "atol": o.atol, "max_steps": o.max_steps,
             "pcoeff": o.pcoeff, "icoeff": o.icoeff,
@@ -332,7 +339,7 @@ def dumps(config: Config, header: str = "") -> str:
         for key, value in values.items():
             spec = SCHEMA[section][key]
             unit = f" [{spec.unit}]" if spec.unit else ""
-            if spec.kind == "points":  # one point per line
+            if spec.kind == "points" and value:  # one point per line
                 lines.append(f"{key} = [  # {spec.doc}{unit}")
                 lines += [f"    {_toml_value(v)},  # MTU {i + 1}" for i, v in enumerate(value)]
                 lines.append("]")

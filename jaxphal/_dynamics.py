@@ -13,7 +13,7 @@ import jax.numpy as jnp
 from jaxtyping import Array, Float
 
 from ._params import Params
-from ._paths import desired_tip
+from ._paths import command_offset, desired_tip
 
 # Beyond this exponent the PE law continues linearly (C1), so a wild Newton iterate
 # cannot overflow exp(); exp(30) ~ 1e13, i.e. a strain of ~4 at the reference b.
@@ -148,6 +148,7 @@ class Aux(eqx.Module):
     """Derived quantities at one instant (all SI); n = number of MTUs."""
 
     desired_tip: Float[Array, "3"]
+    command_tip: Float[Array, "3"]  # desired_tip + command offset
     virtual_tip: Float[Array, "3"]
     real_tip: Float[Array, "3"]
     insertion: Float[Array, "n 3"]  # real insertion points P_i in {0}
@@ -173,8 +174,10 @@ def evaluate(t, y: State, params: Params) -> tuple[State, Aux]:
 
     # Virtual phalange driven at its tip by the flow source (MODEL.md Sec. 4).
     tip_d, v_d = desired_tip(t, params.path, ph)
+    offset, offset_rate = command_offset(t, params.command, params.path.t_start)
+    v_cmd = v_d + offset_rate  # the commanded path: desired path + optimisable offset
     tip_v, v_tip_v, arm_tip = _point(vb, vk, params, ph.tip)
-    qd_dot = v_d - v_tip_v
+    qd_dot = v_cmd - v_tip_v
     f_dv = drv.kd * y.q_d + drv.rd * qd_dot
     fv_t, mv_t, ev_joint, hv_t, hv_r = _coupling(vb, vk, params)
     d_virtual = _body_rates(
@@ -217,7 +220,7 @@ def evaluate(t, y: State, params: Params) -> tuple[State, Aux]:
     )
 
     # Energy bookkeeping: sources in, dissipation out, stored in between.
-    p_drive = jnp.dot(f_dv, v_d)
+    p_drive = jnp.dot(f_dv, v_cmd)
     p_mtc = f_cf * s_dm
     d_ledger = None
     if y.ledger is not None:
@@ -245,6 +248,7 @@ def evaluate(t, y: State, params: Params) -> tuple[State, Aux]:
     dy = State(d_virtual, d_real, qd_dot, d_mtu, d_ledger)
     aux = Aux(
         desired_tip=tip_d,
+        command_tip=tip_d + offset,
         virtual_tip=tip_v,
         real_tip=_point(rb, rk, params, ph.tip)[0],
         insertion=r_p,

@@ -14,6 +14,9 @@ from matplotlib.animation import FuncAnimation, PillowWriter  # noqa: E402
 
 MM = 1e3
 _AXES = "xyz"
+# The plane of each motion: radial view (flexion, Fig. 5), volar view (adduction,
+# Fig. 11); otherwise the distal view (circumduction, Fig. 18).
+_PLANES = {"flexion": ((0, 1), "radial"), "adduction": ((2, 1), "volar")}
 
 
 def _np(traj):
@@ -71,11 +74,7 @@ def postures(traj, path: Path, kind: str, n_poses: int = 7) -> None:
     _setup_3d(ax)
     ax.set_title("Postures: real (solid), virtual (dashed), tendons")
     ax.legend(loc="upper left", fontsize=8)
-    # The plane of the motion: radial view (flexion, Fig. 5), volar view (adduction,
-    # Fig. 11), distal view (circumduction, Fig. 18).
-    (i, j), view = {"flexion": ((0, 1), "radial"), "adduction": ((2, 1), "volar")}.get(
-        kind, ((0, 2), "distal")
-    )
+    (i, j), view = _PLANES.get(kind, ((0, 2), "distal"))
     ax2 = fig.add_subplot(1, 2, 2)
     for name, style in (("virtual_tip", "--"), ("real_tip", "-"), ("desired_tip", ":")):
         p = getattr(traj, name) * MM
@@ -174,6 +173,49 @@ def animation(traj, path: Path, frames: int = 60) -> None:
     anim = FuncAnimation(fig, draw, frames=len(idx))
     anim.save(path, writer=PillowWriter(fps=12))
     plt.close(fig)
+
+
+def loss_curve(losses, path: Path, label: str) -> None:
+    """Objective against optimisation step."""
+    fig, ax = plt.subplots(figsize=(6, 3.5))
+    ax.plot(np.arange(len(losses)), losses, "o-", ms=3)
+    ax.set(xlabel="step", ylabel="objective", title=label)
+    if (losses > 0).all():
+        ax.set_yscale("log")
+    ax.grid(alpha=0.3, which="both")
+    _save(fig, path)
+
+
+def tip_paths(before, after, path: Path, kind: str) -> None:
+    """Desired tip path against the real tip before and after tuning (plane of motion)."""
+    (i, j), view = _PLANES.get(kind, ((0, 2), "distal"))
+    fig, ax = plt.subplots(figsize=(6, 5))
+    ax.plot(*(before.desired_tip[:, [i, j]] * MM).T, ":", color="k", label="desired path")
+    ax.plot(*(before.real_tip[:, [i, j]] * MM).T, "-", label="real tip, nominal")
+    ax.plot(*(after.real_tip[:, [i, j]] * MM).T, "-", label="real tip, optimised")
+    if np.abs(after.command_tip - after.desired_tip).max() > 0:
+        ax.plot(*(after.command_tip[:, [i, j]] * MM).T, "--", lw=1, label="optimised command")
+    rms = lambda tr: np.sqrt(np.mean(np.sum((tr.real_tip - tr.desired_tip) ** 2, 1))) * MM  # noqa: E731
+    ax.set(xlabel=f"{'XYZ'[i]}0 [mm]", ylabel=f"{'XYZ'[j]}0 [mm]", aspect="equal",
+           title=f"Tip vs desired path ({view} view): RMS {rms(before):.3g} -> {rms(after):.3g} mm")
+    ax.legend(fontsize=8)
+    ax.grid(alpha=0.3)
+    _save(fig, path)
+
+
+def sensitivity_bars(rows, metrics, path: Path, values, top: int = 12) -> None:
+    """Horizontal bars of d log metric / d log parameter, largest first, one panel per metric."""
+    fig, axes = plt.subplots(1, len(metrics), figsize=(5 * len(metrics), 0.35 * top + 1.5))
+    for ax, m in zip(np.atleast_1d(axes), metrics):
+        key = f"elasticity_{m}"
+        best = sorted(rows, key=lambda r: -abs(r[key]))[:top][::-1]
+        ax.barh([r["parameter"] for r in best], [r[key] for r in best],
+                color=["C3" if r[key] > 0 else "C0" for r in best])
+        ax.set(title=f"{m} = {values[m]:.3g}", xlabel="d log metric / d log parameter")
+        ax.axvline(0, color="k", lw=0.5)
+        ax.tick_params(axis="y", labelsize=7)
+    fig.tight_layout()
+    _save(fig, path)
 
 
 def write_all(

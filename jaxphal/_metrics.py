@@ -43,9 +43,35 @@ def effort(traj: Trajectory):
     return jnp.mean(jnp.sum(traj.f_cf**2, axis=-1))
 
 
+def active_effort(traj: Trajectory):
+    """mean_t sum_i (F_CF,i - F_PT)^2 [N^2]: controller effort beyond the pre-tension.
+
+    Unlike `effort`, this grows with the gains, so it is what keeps "infinite gain" from
+    being the answer of a tuning run.
+    """
+    return jnp.mean(jnp.sum((traj.f_cf - _pretension(traj)) ** 2, axis=-1))
+
+
+def _pretension(traj: Trajectory):
+    # F_CF = F_PT exactly at t = 0 (the system starts at rest with zero error).
+    return traj.f_cf[0]
+
+
 def peak_force(traj: Trajectory):
     """max_t F_SE per MTU [N]."""
     return jnp.max(traj.f_se, axis=0)
+
+
+def peak_tendon_force(traj: Trajectory):
+    """max over t and MTUs of F_SE [N]."""
+    return jnp.max(traj.f_se)
+
+
+def slack_penalty(traj: Trajectory):
+    """mean_{t>0} sum_i max(0, 1 - F_SE,i / (F_PT / 2))^2 [-]: > 0 once a tendon drops
+    below half the pre-tension (0 at the reference configurations)."""
+    threshold = _pretension(traj) / 2
+    return jnp.mean(jnp.sum(jnp.maximum(0.0, 1.0 - traj.f_se[1:] / threshold) ** 2, axis=-1))
 
 
 def min_force(traj: Trajectory):
@@ -58,3 +84,13 @@ def energy_residual(traj: Trajectory):
     e = traj.energy
     work = sum(jnp.sum(v.reshape(v.shape[0], -1), axis=1) for v in e.input.values())
     return jnp.max(jnp.abs(e.residual)) / jnp.maximum(jnp.max(jnp.abs(work)), 1e-300)
+
+
+LOSSES = {
+    "tracking_mse_mm2": tracking_mse_mm2,
+    "tip_mse_mm2": tip_mse_mm2,
+    "effort": effort,
+    "active_effort": active_effort,
+    "peak_force": peak_tendon_force,
+    "slack_penalty": slack_penalty,
+}

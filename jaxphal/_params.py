@@ -99,6 +99,17 @@ class Path(eqx.Module):
     rpm: Scalar  # N [rev/min]
 
 
+class Command(eqx.Module):
+    """A time-varying offset added to the commanded tip path (trajectory optimisation).
+
+    `offsets[k]` is the offset [m] at knot k; knots sit at uniform times from the
+    motion's start `t_start` (offset 0) to t_end. Zero knots: no offset.
+    """
+
+    offsets: Float[Array, "k 3"]
+    t_end: Scalar  # [s] time of the last knot (the config's sim.t_end)
+
+
 class Params(eqx.Module):
     """All model parameters: one PyTree whose leaves are float64 arrays."""
 
@@ -109,6 +120,7 @@ class Params(eqx.Module):
     mtu: MTU
     path: Path
     gravity: Vec3  # [m/s^2], zero in the paper
+    command: Command
 
     @property
     def n_mtu(self) -> int:

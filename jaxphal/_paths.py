@@ -5,7 +5,7 @@ from __future__ import annotations
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
-from ._params import Path, Phalange
+from ._params import Command, Path, Phalange
 
 KINDS = ("flexion", "adduction", "circumduction")
 
@@ -66,3 +66,32 @@ def breakpoints(path: Path) -> Float[Array, " k"]:
     t1 = path.t_start + path.rise
     t2 = t1 + path.dwell
     return jnp.stack([path.t_start, t1, t2, t2 + path.fall])
+
+
+def command_offset(t, command: Command, t_start):
+    """Offset [m] and its rate [m/s] of the commanded tip path at time t.
+
+    C1 cubic Hermite (Catmull-Rom) through (t_start, 0), (t_1, offsets[0]), ...,
+    (t_end, offsets[-1]) at uniform knots; zero before t_start, held after t_end.
+    """
+    k = command.offsets.shape[0]
+    if k == 0:
+        return jnp.zeros(3), jnp.zeros(3)
+    t_end = command.t_end
+    values = jnp.concatenate([jnp.zeros((1, 3)), command.offsets])  # (k + 1, 3)
+    h = (t_end - t_start) / k
+    # Catmull-Rom tangents, zero at the start, one-sided at the end.
+    ext = jnp.concatenate([values[:1], values, values[-1:]])
+    slopes = (ext[2:] - ext[:-2]) / (2 * h)
+    slopes = slopes.at[0].set(0.0).at[-1].set((values[-1] - values[-2]) / h)
+    x = jnp.clip((t - t_start) / h, 0.0, k - 1e-12)
+    i = jnp.floor(x).astype(int)
+    u = x - i
+    h00, h10, h01, h11 = 2 * u**3 - 3 * u**2 + 1, u**3 - 2 * u**2 + u, -2 * u**3 + 3 * u**2, u**3 - u**2
+    d00, d10, d01, d11 = 6 * u**2 - 6 * u, 3 * u**2 - 4 * u + 1, -6 * u**2 + 6 * u, 3 * u**2 - 2 * u
+    p0, p1, m0, m1 = values[i], values[i + 1], slopes[i] * h, slopes[i + 1] * h
+    pos = h00 * p0 + h10 * m0 + h01 * p1 + h11 * m1
+    rate = (d00 * p0 + d10 * m0 + d01 * p1 + d11 * m1) / h
+    inside = (t > t_start) & (t < t_end)
+    after = t >= t_end
+    return jnp.where(after, values[-1], jnp.where(inside, pos, 0.0)), jnp.where(inside, rate, 0.0)

@@ -53,7 +53,8 @@ class Trajectory(eqx.Module):
 
     t: Float[Array, " t"]  # [s]
     desired_angle: Float[Array, " t"]  # theta_d or theta_c [rad]
-    desired_tip: Float[Array, "t 3"]
+    desired_tip: Float[Array, "t 3"]  # the task's tip path
+    command_tip: Float[Array, "t 3"]  # the path the virtual tip is driven along
     real_com: Float[Array, "t 3"]
     virtual_com: Float[Array, "t 3"]
     real_tip: Float[Array, "t 3"]
@@ -190,6 +191,7 @@ def _package(ts, ys: State, params: Params, stats, result) -> Trajectory:
         t=ts,
         desired_angle=jax.vmap(lambda t: desired_angle(t, params.path)[0])(ts),
         desired_tip=aux.desired_tip,
+        command_tip=aux.command_tip,
         real_com=ys.real.r_c,
         virtual_com=ys.virtual.r_c,
         real_tip=aux.real_tip,
