@@ -1,8 +1,13 @@
 """`jaxphal bench`: speed measured side by side in one run, printed as ratios.
 
-Sections (``--only``): ``simulate`` - one warm 60 s flexion solve and its compile time,
-next to the test suite's NumPy/SciPy reference (tests/reference.py) at the same
-tolerances. Timings are best-of-N wall clock on this machine.
+Sections (``--only``):
+- ``simulate``: one warm 60 s flexion solve and its compile time, next to the test
+  suite's NumPy/SciPy reference (tests/reference.py) at the same tolerances;
+- ``grad``: forward- and reverse-mode gradients of the 60 s flexion loss with respect to
+  K_P and R_D, as multiples of one forward solve, with compile times;
+- ``sweep``: warm vmapped sweeps of 64 and 256 members in sims/s, next to a Python loop
+  over `simulate` and the SciPy reference, with peak memory.
+Timings are best-of-N wall clock on this machine.
 """
 
 from __future__ import annotations
@@ -78,7 +83,104 @@ def bench_simulate(args) -> dict:
     return rows
 
 
-SECTIONS = {"simulate": bench_simulate}
+def bench_grad(args) -> dict:
+    """Cost of d(tracking_mse_mm2)/d(K_P, R_D) in forward and reverse mode, as a
+    multiple of one forward solve of the same loss."""
+    import jax.numpy as jnp
+
+    from . import _metrics
+    from ._config import set_param
+    from ._grad import rollout
+
+    cfg = load_config(args.config, ["sim.energy=false"])
+
+    def loss(theta, mode):
+        p = set_param(set_param(cfg.params, "controller.kp", theta[0]), "controller.rd", theta[1])
+        return _metrics.tracking_mse_mm2(rollout(p, cfg.options, mode=mode))
+
+    theta = jnp.array([float(cfg.params.controller.kp), float(cfg.params.controller.rd)])
+    fns = {
+        "loss (forward solve)": jax.jit(lambda th: loss(th, "reverse")),
+        "forward-mode gradient (jacfwd)": jax.jit(jax.jacfwd(lambda th: loss(th, "forward"))),
+        "reverse-mode gradient (grad)": jax.jit(jax.grad(lambda th: loss(th, "reverse"))),
+    }
+    rows = {}
+    for label, fn in fns.items():
+        t0 = time.perf_counter()
+        compiled = fn.lower(theta).compile()
+        compile_s = time.perf_counter() - t0
+        rows[label] = {"warm_s": best_of(lambda: compiled(theta), args.repeats),
+                       "compile_s": compile_s}
+    base = rows["loss (forward solve)"]["warm_s"]
+    print(f"\n== grad: d tracking_mse_mm2 / d (K_P, R_D), {args.config}, best of {args.repeats}")
+    print(f"{'':34s} {'warm [s]':>10s} {'compile [s]':>12s} {'x forward solve':>16s}")
+    for label, r in rows.items():
+        r["ratio_vs_solve"] = r["warm_s"] / base
+        print(f"{label:34s} {r['warm_s']:10.3f} {r['compile_s']:12.1f} {r['ratio_vs_solve']:15.2f}x")
+    return rows
+
+
+def bench_sweep(args) -> dict:
+    """Warm sweeps of 64 and 256 members over K_P (one compiled chunk per size), next to
+    a Python loop over `simulate` and the SciPy reference, in sims/s."""
+    import numpy as np
+
+    from ._solve import _solve_jit
+    from ._sweep import _compiled, sweep
+
+    cfg = load_config(args.config, ["sim.energy=false"])
+    kp = float(cfg.params.controller.kp)
+    rows = {}
+    for n in (64, 256):
+        grid = {"controller.kp": np.geomspace(kp / 3, kp * 3, n)}
+        first = sweep(cfg, grid)
+        exe = _compiled(cfg, (("controller.kp", ()),), False, tuple(jax.devices()), n)[0]
+        mem = exe.memory_analysis()
+        warm = min(sweep(cfg, {"controller.kp": grid["controller.kp"] * (1 + 1e-6 * r)}).summary[
+            "wall_s"] for r in range(1, max(2, args.repeats // 2)))
+        steps = first.table["steps"]
+        rows[f"jaxphal sweep, {n} members"] = {
+            "sims_per_s": n / warm, "warm_s": warm, "compile_s": first.summary["compile_s"],
+            "steps_min": int(steps.min()), "steps_max": int(steps.max()),
+            "failures": first.summary["failures"],
+            "peak_rss_mb": first.summary["peak_memory_mb"],
+            "xla_temp_mb": getattr(mem, "temp_size_in_bytes", 0) / 2**20 if mem else None,
+        }
+    loop_n = 8
+    kps = np.geomspace(kp / 3, kp * 3, loop_n)
+    compiled = _solve_jit.lower(cfg.params, cfg.options, False).compile()
+    from ._config import set_param
+
+    params = [set_param(cfg.params, "controller.kp", k) for k in kps]
+    jax.block_until_ready(compiled(params[0], cfg.options, False))
+    loop = best_of(lambda: [compiled(p, cfg.options, False) for p in params], 2)
+    rows[f"Python loop over simulate ({loop_n})"] = {"sims_per_s": loop_n / loop, "warm_s": loop}
+    if not args.skip_reference:
+        ref = _reference_module()
+        rp = ref.load(args.config)
+        o = cfg.options
+        for method in ("LSODA", "Radau"):
+            t = best_of(lambda: ref.simulate(rp, rtol=o.rtol, atol=o.atol, method=method), 1)
+            rows[f"SciPy reference ({method})"] = {"sims_per_s": 1 / t, "warm_s": t}
+    print(f"\n== sweep: K_P over [{kp / 3:g}, {kp * 3:g}] N/m, {args.config}, "
+          f"{len(jax.devices())} device(s)")
+    print(f"{'':34s} {'sims/s':>8s} {'wall [s]':>9s} {'compile [s]':>12s} {'steps':>11s} "
+          f"{'peak RSS [MB]':>14s}")
+    for label, r in rows.items():
+        steps = f"{r['steps_min']}-{r['steps_max']}" if "steps_min" in r else "-"
+        comp = f"{r['compile_s']:.1f}" if "compile_s" in r else "-"
+        rss = f"{r['peak_rss_mb']:.0f}" if "peak_rss_mb" in r else "-"
+        print(f"{label:34s} {r['sims_per_s']:8.2f} {r['warm_s']:9.2f} {comp:>12s} {steps:>11s} "
+              f"{rss:>14s}")
+    best = max(r["sims_per_s"] for k, r in rows.items() if k.startswith("jaxphal"))
+    for label, r in rows.items():
+        if not label.startswith("jaxphal"):
+            r["sweep_speedup"] = best / r["sims_per_s"]
+            print(f"best sweep throughput vs {label}: {r['sweep_speedup']:.1f}x")
+    return rows
+
+
+SECTIONS = {"simulate": bench_simulate, "grad": bench_grad, "sweep": bench_sweep}
 
 
 def main(args) -> int:

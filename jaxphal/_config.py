@@ -93,8 +93,9 @@ SCHEMA: dict[str, dict[str, Spec]] = {
         "name": Spec("choice", "", "diffrax solver", default="kvaerno5",
                      choices=("kvaerno3", "kvaerno4", "kvaerno5", "tsit5", "dopri5", "dopri8")),
         "root_finder": Spec("choice", "", "stage solves of implicit solvers: newton = "
-                            "Jacobian every iteration (robust), chord = once per stage (cheaper)",
-                            default="newton", choices=("newton", "chord")),
+                            "Jacobian every iteration (robust), chord = once per stage (cheaper), "
+                            "chord-step = once per step (cheapest in vmapped sweeps)",
+                            default="newton", choices=("newton", "chord", "chord-step")),
         "rtol": Spec("float", "-", "relative tolerance", ">0"),
         "atol": Spec("float", "SI", "absolute tolerance", ">0"),
         "max_steps": Spec("int", "-", "maximum number of solver steps", ">0"),

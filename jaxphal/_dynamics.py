@@ -21,14 +21,29 @@ _EXP_CAP = 30.0
 _TINY = 1e-30
 
 
+# 3-vector algebra written out component by component: XLA fuses these into one
+# elementwise kernel, while tiny dots and length-3 reductions run as separate, slow
+# kernels on CPU (most of all inside the batched Jacobians of vmapped solves).
+def dot3(a, b):
+    """a . b over the last axis (length 3)."""
+    return a[..., 0] * b[..., 0] + a[..., 1] * b[..., 1] + a[..., 2] * b[..., 2]
+
+
+def cross3(a, b):
+    """a x b over the last axis (length 3)."""
+    ax, ay, az = a[..., 0], a[..., 1], a[..., 2]
+    bx, by, bz = b[..., 0], b[..., 1], b[..., 2]
+    return jnp.stack([ay * bz - az * by, az * bx - ax * bz, ax * by - ay * bx], axis=-1)
+
+
 def matvec(m, v):
-    """m @ v for a 3x3 matrix, as a broadcast multiply-add (tiny dots are slow on CPU)."""
-    return jnp.sum(m * v[..., None, :], axis=-1)
+    """m @ v for a 3x3 matrix m and 3-vectors v (..., 3)."""
+    return jnp.stack([dot3(m[i], v) for i in range(3)], axis=-1)
 
 
-def safe_norm(v, axis=-1):
-    """Euclidean norm whose gradient at v = 0 is 0, not NaN (double-where)."""
-    sq = jnp.sum(v * v, axis=axis)
+def safe_norm(v):
+    """Euclidean norm over the last axis whose gradient at v = 0 is 0, not NaN."""
+    sq = dot3(v, v)
     ok = sq > _TINY
     return jnp.where(ok, jnp.sqrt(jnp.where(ok, sq, 1.0)), 0.0)
 
@@ -122,7 +137,7 @@ def _kinematics(b: Body, params: Params) -> Kinematics:
 def _point(b: Body, k: Kinematics, params: Params, x_body):
     """Position and velocity in {0} of body points `x_body` (..., 3) [m], [m/s]."""
     arm = matvec(b.rot, x_body - params.phalange.com)
-    return b.r_c + arm, k.v_c + jnp.cross(k.omega, arm), arm
+    return b.r_c + arm, k.v_c + cross3(k.omega, arm), arm
 
 
 def _coupling(b: Body, k: Kinematics, params: Params):
@@ -133,14 +148,14 @@ def _coupling(b: Body, k: Kinematics, params: Params):
     f_t = -j.kt * r_o - j.rt * v_o
     tau = matvec(b.rot, -j.kr * b.theta - j.rr * k.omega_b)
     energy = 0.5 * jnp.sum(j.kt * r_o**2) + 0.5 * jnp.sum(j.kr * b.theta**2)
-    heat_t = jnp.sum(j.rt * v_o**2)
-    heat_r = jnp.sum(j.rr * k.omega_b**2)
-    return f_t, jnp.cross(arm_o, f_t) + tau, energy, heat_t, heat_r
+    heat_t = dot3(j.rt, v_o * v_o)
+    heat_r = dot3(j.rr, k.omega_b * k.omega_b)
+    return f_t, cross3(arm_o, f_t) + tau, energy, heat_t, heat_r
 
 
 def _body_rates(b: Body, k: Kinematics, force, torque) -> Body:
     """p' = sum F, h' = sum r x F + tau, R' = [w x] R, r_C' = v_C, theta_b' = omega_b."""
-    rot_dot = jnp.cross(k.omega, b.rot.T).T  # [w x] R, column by column
+    rot_dot = cross3(k.omega, b.rot.T).T  # [w x] R, column by column
     return Body(force, torque, rot_dot, k.v_c, k.omega_b)
 
 
@@ -165,6 +180,98 @@ class Aux(eqx.Module):
     power_in: Float[Array, ""]  # [W]
 
 
+class Tendons(eqx.Module):
+    """Lines of pull of the n MTUs on one phalange (MODEL.md Sec. 5)."""
+
+    insertion: Float[Array, "n 3"]  # P_i in {0} [m]
+    velocity: Float[Array, "n 3"]  # dP_i/dt [m/s]
+    arm: Float[Array, "n 3"]  # P_i - r_C [m]
+    length: Float[Array, " n"]  # |H_i - P_i| [m]
+    direction: Float[Array, "n 3"]  # u_i = (H_i - P_i) / |H_i - P_i|
+    speed: Float[Array, " n"]  # u_i . v_Pi [m/s], the shortening speed (= -d length/dt)
+
+
+def tendons(b: Body, k: Kinematics, params: Params) -> Tendons:
+    """Insertion points, tendon lengths and directions of pull of a phalange."""
+    mtu = params.mtu
+    r_p, v_p, arm_p = _point(b, k, params, mtu.insertions)
+    d = mtu.origins - r_p
+    length = safe_norm(d)
+    u = d / jnp.maximum(length, _TINY)[:, None]
+    return Tendons(r_p, v_p, arm_p, length, u, dot3(u, v_p))
+
+
+class Virtual(eqx.Module):
+    """The virtual phalange driven at its tip (MODEL.md Sec. 4): rates and forces."""
+
+    d_body: Body
+    qd_dot: Float[Array, "3"]  # drive spring rate [m/s]
+    f_dv: Float[Array, "3"]  # drive force on the virtual tip [N]
+    tip: Float[Array, "3"]  # virtual tip position [m]
+    joint_energy: Float[Array, ""]  # [J]
+    heat_t: Float[Array, ""]  # translational damper heat rate [W]
+    heat_r: Float[Array, ""]  # rotational damper heat rate [W]
+
+
+def driven_virtual(vb: Body, vk: Kinematics, q_d, v_cmd, params: Params) -> Virtual:
+    """Rates of the virtual phalange whose tip is driven with velocity `v_cmd` [m/s]
+    through the drive spring-damper (eqs. 24-28): q_d' = v_cmd - v_O12v,
+    F_dv = K_d q_d + R_d q_d'."""
+    ph, drv = params.phalange, params.drive
+    tip_v, v_tip_v, arm_tip = _point(vb, vk, params, ph.tip)
+    qd_dot = v_cmd - v_tip_v
+    f_dv = drv.kd * q_d + drv.rd * qd_dot
+    f_t, m_t, e_joint, h_t, h_r = _coupling(vb, vk, params)
+    d_body = _body_rates(
+        vb, vk, f_t + f_dv + ph.mass * params.gravity, m_t + cross3(arm_tip, f_dv)
+    )
+    return Virtual(d_body, qd_dot, f_dv, tip_v, e_joint, h_t, h_r)
+
+
+class Actuated(eqx.Module):
+    """The real phalange pulled by the Hill MTUs (eqs. 19-23): rates and forces."""
+
+    d_body: Body
+    dq_se: Float[Array, " n"]  # [m/s]
+    dq_pe: Float[Array, " n"]  # [m/s]
+    dp_dm: Float[Array, " n"]  # [N]
+    f_se: Float[Array, " n"]  # [N]
+    f_pe: Float[Array, " n"]  # [N]
+    f_de: Float[Array, " n"]  # [N]
+    s_dm: Float[Array, " n"]  # free-end speed [m/s]
+    strain: Float[Array, " n"]  # b q_PE / L0 [-]
+    joint_energy: Float[Array, ""]  # [J]
+    heat_t: Float[Array, ""]  # [W]
+    heat_r: Float[Array, ""]  # [W]
+
+
+def actuated_real(
+    rb: Body, rk: Kinematics, tendon: Tendons, q_se, q_pe, p_dm, f_cf, params: Params
+) -> Actuated:
+    """Rates of the MTU states and of the real phalange for activation forces `f_cf` [N]
+    (passive Hill MTUs with a tension-only SE, exponential PE in parallel with R_DE,
+    eqs. 19-21; the SE forces act on the real phalange at the insertions, eqs. 22-23)."""
+    mtu, ph = params.mtu, params.phalange
+    strain = mtu.pe_b * q_pe / mtu.rest_length
+    f_se = mtu.kse * jnp.maximum(q_se, 0.0)
+    f_pe = mtu.pe_a * (capped_exp(strain) - 1.0)
+    f_de = f_se - f_pe
+    qpe_dot = f_de / mtu.rde
+    s_dm = p_dm / mtu.free_mass
+    f_t, m_t, e_joint, h_t, h_r = _coupling(rb, rk, params)
+    f_mtu = f_se[:, None] * tendon.direction
+    d_body = _body_rates(
+        rb,
+        rk,
+        f_t + jnp.sum(f_mtu, axis=0) + ph.mass * params.gravity,
+        m_t + jnp.sum(cross3(tendon.arm, f_mtu), axis=0),
+    )
+    return Actuated(
+        d_body, s_dm - qpe_dot - tendon.speed, qpe_dot, f_cf - f_se,
+        f_se, f_pe, f_de, s_dm, strain, e_joint, h_t, h_r,
+    )
+
+
 def evaluate(t, y: State, params: Params) -> tuple[State, Aux]:
     """State derivative dy/dt and the derived quantities at time t [s]."""
     ph, mtu, ctl, drv = params.phalange, params.mtu, params.controller, params.drive
@@ -176,67 +283,39 @@ def evaluate(t, y: State, params: Params) -> tuple[State, Aux]:
     tip_d, v_d = desired_tip(t, params.path, ph)
     offset, offset_rate = command_offset(t, params.command, params.path.t_start)
     v_cmd = v_d + offset_rate  # the commanded path: desired path + optimisable offset
-    tip_v, v_tip_v, arm_tip = _point(vb, vk, params, ph.tip)
-    qd_dot = v_cmd - v_tip_v
-    f_dv = drv.kd * y.q_d + drv.rd * qd_dot
-    fv_t, mv_t, ev_joint, hv_t, hv_r = _coupling(vb, vk, params)
-    d_virtual = _body_rates(
-        vb, vk, fv_t + f_dv + gravity_force, mv_t + jnp.cross(arm_tip, f_dv)
-    )
+    virt = driven_virtual(vb, vk, y.q_d, v_cmd, params)
 
     # Lines of pull, real and virtual (MODEL.md Sec. 5).
-    r_p, v_p, arm_p = _point(rb, rk, params, mtu.insertions)
-    r_pv, v_pv, _ = _point(vb, vk, params, mtu.insertions)
-    d, dv = mtu.origins - r_p, mtu.origins - r_pv
-    length, length_v = safe_norm(d), safe_norm(dv)
-    u = d / jnp.maximum(length, _TINY)[:, None]
-    uv = dv / jnp.maximum(length_v, _TINY)[:, None]
-    s_p = jnp.sum(u * v_p, axis=-1)  # insertion speed toward the origin
+    real_t, virt_t = tendons(rb, rk, params), tendons(vb, vk, params)
 
     # Muscle-tendon controllers, eq. 17 (muscles only pull).
     m = y.mtu
-    eps_dot = jnp.sum(uv * v_pv, axis=-1) - s_p
+    eps_dot = virt_t.speed - real_t.speed
     f_cf = jnp.maximum(ctl.kp * m.eps + ctl.rd * eps_dot + ctl.pretension, 0.0)
 
-    # Hill MTUs, eqs. 19-21 (tension-only SE, exponential PE in parallel with R_DE).
-    strain = mtu.pe_b * m.q_pe / mtu.rest_length
-    f_se = mtu.kse * jnp.maximum(m.q_se, 0.0)
-    f_pe = mtu.pe_a * (capped_exp(strain) - 1.0)
-    f_de = f_se - f_pe
-    qpe_dot = f_de / mtu.rde
-    s_dm = m.p_dm / mtu.free_mass
-    d_mtu = Muscles(
-        q_se=s_dm - qpe_dot - s_p, q_pe=qpe_dot, p_dm=f_cf - f_se, eps=eps_dot
-    )
-
-    # Real phalange: joint coupling plus the MTU forces at the insertions (eqs. 22-23).
-    fr_t, mr_t, er_joint, hr_t, hr_r = _coupling(rb, rk, params)
-    f_mtu = f_se[:, None] * u
-    d_real = _body_rates(
-        rb,
-        rk,
-        fr_t + jnp.sum(f_mtu, axis=0) + gravity_force,
-        mr_t + jnp.sum(jnp.cross(arm_p, f_mtu), axis=0),
-    )
+    # Hill MTUs and the real phalange they pull (eqs. 19-23).
+    act = actuated_real(rb, rk, real_t, m.q_se, m.q_pe, m.p_dm, f_cf, params)
+    f_se, f_de, strain = act.f_se, act.f_de, act.strain
+    d_mtu = Muscles(q_se=act.dq_se, q_pe=act.dq_pe, p_dm=act.dp_dm, eps=eps_dot)
 
     # Energy bookkeeping: sources in, dissipation out, stored in between.
-    p_drive = jnp.dot(f_dv, v_cmd)
-    p_mtc = f_cf * s_dm
+    p_drive = dot3(virt.f_dv, v_cmd)
+    p_mtc = f_cf * act.s_dm
     d_ledger = None
     if y.ledger is not None:
         d_ledger = Ledger(
             work_drive=p_drive,
             work_mtc=p_mtc,
-            joint_t=jnp.stack([hv_t, hr_t]),
-            joint_r=jnp.stack([hv_r, hr_r]),
-            drive=drv.rd * jnp.sum(qd_dot**2),
+            joint_t=jnp.stack([virt.heat_t, act.heat_t]),
+            joint_r=jnp.stack([virt.heat_r, act.heat_r]),
+            drive=drv.rd * dot3(virt.qd_dot, virt.qd_dot),
             de=f_de**2 / mtu.rde,
         )
     stored = {
         "kinetic_virtual": _kinetic(vb, vk, ph),
         "kinetic_real": _kinetic(rb, rk, ph),
-        "joint_virtual": ev_joint,
-        "joint_real": er_joint,
+        "joint_virtual": virt.joint_energy,
+        "joint_real": act.joint_energy,
         "drive_spring": 0.5 * drv.kd * jnp.sum(y.q_d**2),
         "gravity": -jnp.dot(gravity_force, vb.r_c + rb.r_c),
         "free_mass": jnp.sum(m.p_dm**2) / (2 * mtu.free_mass),
@@ -245,20 +324,20 @@ def evaluate(t, y: State, params: Params) -> tuple[State, Aux]:
             mtu.pe_a * (mtu.rest_length / mtu.pe_b * capped_exp_integral(strain) - m.q_pe)
         ),
     }
-    dy = State(d_virtual, d_real, qd_dot, d_mtu, d_ledger)
+    dy = State(virt.d_body, act.d_body, virt.qd_dot, d_mtu, d_ledger)
     aux = Aux(
         desired_tip=tip_d,
         command_tip=tip_d + offset,
-        virtual_tip=tip_v,
+        virtual_tip=virt.tip,
         real_tip=_point(rb, rk, params, ph.tip)[0],
-        insertion=r_p,
-        virtual_insertion=r_pv,
-        tendon_length=length,
-        virtual_tendon_length=length_v,
-        f_dv=f_dv,
+        insertion=real_t.insertion,
+        virtual_insertion=virt_t.insertion,
+        tendon_length=real_t.length,
+        virtual_tendon_length=virt_t.length,
+        f_dv=virt.f_dv,
         f_cf=f_cf,
         f_se=f_se,
-        f_pe=f_pe,
+        f_pe=act.f_pe,
         f_de=f_de,
         eps_dot=eps_dot,
         stored=stored,

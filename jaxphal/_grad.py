@@ -279,6 +279,7 @@ def tune(
         rows.append([step, value, *(float(terms[n]) for n in terms_names), *values,
                      float(np.linalg.norm(grad))])
         if not (math.isfinite(value) and np.isfinite(grad).all()):
+            write_atomic(out / "history.csv", _csv(header, rows))
             stopped = (f"step {step}: non-finite {'loss' if not math.isfinite(value) else 'gradient'}"
                        " (the solve failed or diverged at these parameters)")
             break

@@ -80,7 +80,7 @@ class Trajectory(eqx.Module):
     state: State  # the raw solver states on the grid
 
 
-ROOT_FINDERS = ("newton", "chord")
+ROOT_FINDERS = ("newton", "chord", "chord-step")
 
 
 def _solver(options: Options):
@@ -91,8 +91,10 @@ def _solver(options: Options):
       virtual phalange under ~5 N tension (chord then needs ~3x the steps).
     - "chord": Jacobian once per stage, then chord iterations; about half the cost of
       "newton" per step for flexion and adduction, with ~10% more steps.
-    diffrax's own default (one Jacobian per step, kappa = 0.01) rejected most large
-    steps here for non-convergence.
+    - "chord-step": Jacobian once per step (diffrax's scheme) with a looser Newton
+      stopping test (kappa 0.5; diffrax's 0.01 rejects most large steps here): ~40% more
+      steps than "chord" but a sixth of the LU factorisations, which is what bounds
+      vmapped sweeps on CPU. Flexion and adduction only, like "chord".
     """
     try:
         cls = SOLVERS[options.solver]
@@ -105,9 +107,13 @@ def _solver(options: Options):
     tol = (options.rtol, options.atol, optx.rms_norm)
     if options.root_finder == "newton":
         return cls(root_finder=optx.Newton(*tol))
+    chord = dfx.VeryChord(*tol, kappa=0.5)
     if options.root_finder == "chord":
-        per_stage = type(f"{cls.__name__}PerStage", (cls,), {"calculate_jacobian": CalculateJacobian.every_stage})
-        return per_stage(root_finder=dfx.VeryChord(*tol, kappa=0.5))
+        per_stage = type(f"{cls.__name__}PerStage", (cls,),
+                         {"calculate_jacobian": CalculateJacobian.every_stage})
+        return per_stage(root_finder=chord)
+    if options.root_finder == "chord-step":
+        return cls(root_finder=chord)
     raise ValueError(f"solver.root_finder: unknown {options.root_finder!r}; expected {ROOT_FINDERS}")
 
 
@@ -227,14 +233,17 @@ class SimulationError(RuntimeError):
     """A solve that did not reach t_end; the message says why, in one line."""
 
 
-def status(result) -> str:
-    """Short name of a concrete `RESULTS` item: 'ok', 'max_steps_reached', ..."""
-    if result == RESULTS.successful:
-        return "ok"
+def status_name(code) -> str:
+    """Short name of a `RESULTS` code: 'ok', 'max_steps_reached', ..."""
     for name, item in RESULTS._name_to_item.items():  # equinox Enumeration's name table
-        if result == item:
-            return name
+        if int(item._value) == int(code):
+            return "ok" if item == RESULTS.successful else name
     return "failed"
+
+
+def status(result) -> str:
+    """Short name of a concrete `RESULTS` item."""
+    return status_name(result._value)
 
 
 def check(traj: Trajectory) -> Trajectory:

@@ -1,0 +1,128 @@
+"""Gradients through the adaptive implicit solve: AD against central finite differences,
+forward against reverse mode, tuning and sensitivities."""
+
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jaxphal as jp
+from conftest import config_path
+from jaxphal._cli import main
+from jaxphal._grad import Objective, rollout, sensitivities, tune, value_and_grad
+from jaxphal import _metrics
+
+GRAD_RTOL = 1e-3  # AD vs central FD, relative
+RESOLVABLE = 1e-2  # components smaller than this fraction of the gradient are below FD noise
+TIGHT = {"solver.rtol": 1e-10, "solver.atol": 1e-13, "solver.max_steps": 100_000,
+         "solver.root_finder": "newton",  # chord can stall at this tolerance (see README)
+         "sim.energy": False}
+
+
+def _log_gain_loss(case):
+    cfg = jp.load_config(config_path(case), TIGHT)
+
+    def loss(log_gains, mode):
+        kp, rd = jnp.exp(log_gains)
+        p = jp.set_param(jp.set_param(cfg.params, "controller.kp", kp), "controller.rd", rd)
+        return _metrics.tracking_mse_mm2(rollout(p, cfg.options, mode=mode))
+
+    return loss
+
+
+def _check_against_fd(case, points):
+    loss = _log_gain_loss(case)
+    f = jax.jit(lambda z: loss(z, "forward"))
+    g = jax.jit(jax.jacfwd(lambda z: loss(z, "forward")))
+    h = 1e-3  # relative step in each gain
+    for kp, rd in points:
+        z = jnp.log(jnp.array([kp, rd]))
+        ad = np.asarray(g(z))
+        fd = np.array([(f(z + e) - f(z - e)) / (2 * h) for e in h * jnp.eye(2)])
+        assert np.isfinite(ad).all() and np.isfinite(fd).all()
+        scale = np.abs(fd).max()
+        assert np.abs(ad - fd).max() <= GRAD_RTOL * scale, (case, kp, rd, ad, fd)
+        for i in np.nonzero(np.abs(fd) >= RESOLVABLE * scale)[0]:
+            assert abs(ad[i] - fd[i]) <= GRAD_RTOL * abs(fd[i]), (case, kp, rd, i, ad, fd)
+
+
+@pytest.mark.parametrize("case", ["flexion", "adduction", "circumduction"])
+def test_gain_gradients_match_finite_differences_at_reference(case):
+    cfg = jp.load_config(config_path(case))
+    _check_against_fd(case, [(float(cfg.params.controller.kp), float(cfg.params.controller.rd))])
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("case, points", [
+    # (K_P, R_D) = (3e4, 1) is left out: at rtol 1e-10 that lightly damped high-gain loop
+    # makes the solver crawl (100k steps); it solves fine at the default tolerance.
+    ("flexion", [(1e3, 1.0), (1e3, 100.0), (1e4, 10.0), (3e4, 100.0)]),
+    ("adduction", [(1e3, 1.0), (3e4, 100.0)]),
+    # Circumduction with K_P >= 1e3 drives tendons slack and chattering (F_SE hits 0,
+    # thousands of steps): FD is ill-posed there, so its grid stays in the stable range.
+    ("circumduction", [(10.0, 1.0), (200.0, 50.0)]),
+])
+def test_gain_gradients_match_finite_differences_across_gains(case, points):
+    _check_against_fd(case, points)
+
+
+def test_forward_and_reverse_modes_agree():
+    cfg = jp.load_config(config_path("circumduction"), {"sim.t_end": 30.0, "sim.save_dt": 0.5})
+    wrt = ["controller.kp", "controller.rd", "drive.kd"]
+    objective = Objective.parse("default")
+    v_f, g_f, mode_f, _ = value_and_grad(cfg, wrt, objective, "forward")
+    v_r, g_r, mode_r, _ = value_and_grad(cfg, wrt, objective, "reverse")
+    assert (mode_f, mode_r) == ("forward", "reverse")
+    np.testing.assert_allclose(float(v_f), float(v_r), rtol=1e-12)
+    for k in wrt:
+        assert np.isfinite(g_f[k]) and g_f[k] != 0
+        np.testing.assert_allclose(g_f[k], g_r[k], rtol=1e-7)
+
+
+def test_short_tuning_run_decreases_objective(tmp_path):
+    cfg = jp.load_config(config_path("circumduction"), {"sim.t_end": 30.0, "sim.save_dt": 0.5})
+    info = tune(cfg, ["controller.kp", "controller.rd"], Objective.parse("default"), steps=4,
+                out=tmp_path, progress=False)
+    assert info["best_loss"] < 0.99 * info["initial_loss"]
+    history = np.loadtxt(tmp_path / "history.csv", delimiter=",", skiprows=1)
+    assert history.shape[0] == 4 and history[-1, 1] < history[0, 1]
+    again = jp.load_config(tmp_path / "best.toml")  # a complete config simulate can run
+    assert float(again.params.controller.kp) == pytest.approx(info["best"]["controller.kp"])
+    assert (tmp_path / "loss_curve.png").stat().st_size > 0
+
+
+def test_tuning_stops_on_non_finite_loss_and_keeps_best(tmp_path, capsys):
+    # Tracking alone favours higher gains; a huge learning rate throws K_P from 50 to
+    # ~1000 N/m, where circumduction's tendons
+    # chatter slack/taut and the solve runs out of steps: the loss is non-finite, the run
+    # stops with a one-line message, and the best-so-far config stays on disk.
+    code = main(["tune", str(config_path("circumduction")), "--wrt", "controller.kp",
+                 "--loss", "tracking_mse_mm2", "--steps", "5", "--lr", "3", "--out", str(tmp_path), "-q",
+                 "--set", "solver.max_steps=1500", "--set", "sim.t_end=30.0"])
+    err = capsys.readouterr().err
+    assert code == 1 and "non-finite loss" in err and len(err.strip().splitlines()) == 1
+    history = np.loadtxt(tmp_path / "history.csv", delimiter=",", skiprows=1, ndmin=2)
+    assert history.shape[0] >= 2 and np.isfinite(history[0, 1])
+    kept = jp.load_config(tmp_path / "best.toml")
+    assert float(kept.params.controller.kp) == pytest.approx(50.0)
+
+
+def test_grad_cli_prints_json(capsys):
+    code = main(["grad", str(config_path("circumduction")), "--wrt", "controller.kp,controller.rd",
+                 "--set", "sim.t_end=20.0"])
+    out = json.loads(capsys.readouterr().out)
+    assert code == 0 and out["mode"] == "forward"
+    assert set(out["grad"]) == {"controller.kp", "controller.rd"}
+    assert np.isfinite(out["loss"]) and all(np.isfinite(v) for v in out["grad"].values())
+
+
+@pytest.mark.slow
+def test_sensitivities_match_scaling_laws():
+    """Peak tendon force scales with the pre-tension (elasticity 1), effort with its
+    square (elasticity 2): an independent check of the reverse-mode sensitivities."""
+    rows, _ = sensitivities(jp.load_config(config_path("flexion")))
+    row = next(r for r in rows if r["parameter"] == "controller.pretension")
+    assert row["elasticity_peak_force"] == pytest.approx(1.0, rel=0.02)
+    assert row["elasticity_effort"] == pytest.approx(2.0, rel=0.02)
