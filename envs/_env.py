@@ -1,0 +1,314 @@
+"""The JAX-native functional environments (gymnax `Environment` API).
+
+    env = PhalangeTrack()
+    params = env.default_params                    # EnvParams, a PyTree
+    obs, state = env.reset(key, params)
+    obs, state, reward, terminated, truncated, info = env.step(key, state, action, params)
+
+Everything is pure and jit-/vmap-able; `EnvParams` leaves (physics, control interval,
+reward weights, task ranges) are traced, so they can differ per environment of a batch
+without recompiling. `step` resets automatically when an episode ends; the observation
+it returns is then the new episode's first, and `info["final_observation"]` holds the
+last one of the episode that ended (`step_env` is the step without the reset).
+
+The agent replaces the paper's virtual CNS: it sees the real phalange and the desired
+motion and sets the four activation forces F_CF,i = F_max a_i, a_i in [0, 1] (clipped).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+from pathlib import Path as _FsPath
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+from jaxtyping import Array, Bool, Float, Int, PRNGKeyArray
+
+import jaxphal
+from jaxphal._params import Params
+
+from . import _physics as phys
+from . import _tasks as tasks
+
+CONFIGS = _FsPath(__file__).resolve().parent.parent / "configs"
+# Termination reasons, info["termination_reason"] (0: none).
+REASONS = ("none", "non_finite", "tendon_force", "tendon_slack", "tendon_length", "joint")
+PREVIEW = (0.05, 0.1, 0.2)  # look-ahead of the desired tip in the observation [s]
+OBS_SIZE = 6 + 3 + 3 + 3 + 4 + 4 + 4 + 3 + 3 + 3 * len(PREVIEW) + 4 + 1
+OBS_LIMIT = 100.0
+# Observation scales: every entry is O(1) in normal operation.
+_POS, _VEL, _OMEGA, _LEN, _LEN_RATE = 0.01, 0.05, 2.0, 0.005, 0.02  # m, m/s, rad/s, m, m/s
+
+
+class EnvParams(eqx.Module):
+    """Everything an episode depends on; every leaf is a traced array.
+
+    physics: jaxphal model parameters (the `path`, `controller` and `drive` sections are
+      used only by the PD CNS baseline); plant0: the settled pre-tension equilibrium
+      every episode starts from (see `settle`); dt: control interval [s]; horizon:
+      episode length [s]; f_max: activation force at a = 1 [N]; w_effort: effort weight
+      [mm of tip error per unit of sum a_i^2]; error_cap: tip error charged per second of
+      the horizon left when an episode terminates [mm]; limits: divergence thresholds.
+    """
+
+    physics: Params
+    plant0: phys.Plant
+    dt: Float[Array, ""]
+    horizon: Float[Array, ""]
+    f_max: Float[Array, ""]
+    w_effort: Float[Array, ""]
+    error_cap: Float[Array, ""]
+    max_force: Float[Array, ""]  # [N] SE force above which the state has diverged
+    max_slack: Float[Array, ""]  # [m] SE slack beyond which the free end has flown off
+    length_range: Float[Array, "2"]  # tendon length / upright length must stay inside
+    max_joint: Float[Array, ""]  # [m] displacement of the base O11 from the origin
+    ranges: tasks.TrackRanges | tasks.ReachRanges
+
+
+class EnvState(eqx.Module):
+    plant: phys.Plant
+    task: tasks.Task
+    t: Float[Array, ""]  # time since the episode started [s]
+    steps: Int[Array, ""]
+    last_action: Float[Array, " n"]  # a in [0, 1]^n, as applied
+    rest_length: Float[Array, " n"]  # tendon lengths at the start [m]
+
+
+@functools.cache
+def _default_physics(config: str) -> Params:
+    return jaxphal.load_config(CONFIGS / config).params
+
+
+@eqx.filter_jit
+def settle(physics: Params, f_pt, dt=0.01, seconds: float = 10.0, n_sub: int = 2) -> phys.Plant:
+    """The pre-tension equilibrium: from rest with F_CF = F_PT on every MTU for
+    `seconds` (MODEL.md Sec. 8: the PE elements settle in ~6 s), with the env's own
+    integrator so it is a fixed point of the discrete dynamics. Run once per physics
+    (the default params cache it), never per reset."""
+    f = jnp.full(physics.n_mtu, f_pt)
+
+    def body(y, _):
+        return phys.advance_plant(y, f, physics, dt, n_sub), None
+
+    y, _ = jax.lax.scan(body, phys.rest_plant(physics), None, length=int(round(seconds / dt)))
+    return y
+
+
+@dataclasses.dataclass(frozen=True)
+class PhalangeEnv:
+    """Base class: the plant, observation, reward and termination shared by the tasks.
+
+    Static settings (changing them recompiles): `n_sub`, ROS2 substeps per control
+    interval (the integrator of `envs._physics`).
+    """
+
+    n_sub: int = 2
+    config: str = "circumduction.toml"  # physics: joint free about X0 and Z0
+
+    name = "PhalangeEnv"
+    default_horizon = 6.0
+
+    # ------------------------------------------------------------------ params
+    def default_ranges(self):
+        raise NotImplementedError
+
+    def sample_task(self, key, ranges) -> tasks.Task:
+        raise NotImplementedError
+
+    @property
+    def default_params(self) -> EnvParams:
+        return _default_params(self)
+
+    def make_params(self, physics: Params | None = None, **overrides) -> EnvParams:
+        """EnvParams for `physics` (default: configs/<config>), settled once."""
+        physics = _default_physics(self.config) if physics is None else physics
+        f = lambda x: jnp.asarray(x, dtype=jnp.float64)  # noqa: E731
+        values = dict(
+            dt=0.01, horizon=self.default_horizon, f_max=0.05, w_effort=1.0, error_cap=80.0,
+            max_force=1.0, max_slack=0.005, length_range=(0.5, 1.6), max_joint=0.001,
+            ranges=self.default_ranges(),
+        )
+        unknown = set(overrides) - set(values)
+        if unknown:
+            raise TypeError(f"make_params: unknown parameter {sorted(unknown)[0]!r}")
+        values.update(overrides)
+        ranges = values.pop("ranges")
+        plant0 = settle(physics, physics.controller.pretension, n_sub=self.n_sub)
+        return EnvParams(physics=physics, plant0=plant0, ranges=ranges,
+                         **{k: f(v) for k, v in values.items()})
+
+    # ------------------------------------------------------------------ spaces
+    @property
+    def num_actions(self) -> int:
+        return 4
+
+    @property
+    def obs_size(self) -> int:
+        return OBS_SIZE
+
+    # ------------------------------------------------------------------ API
+    def reset(self, key: PRNGKeyArray, params: EnvParams) -> tuple[Array, EnvState]:
+        """First observation and state of a new episode (task sampled from `key`)."""
+        task = self.sample_task(key, params.ranges)
+        plant = params.plant0
+        r = phys.readout(plant, params.physics)
+        n = params.physics.n_mtu
+        f_pt = params.physics.controller.pretension
+        state = EnvState(plant, task, jnp.zeros(()), jnp.zeros((), jnp.int32),
+                         jnp.full(n, f_pt) / params.f_max, r.length)
+        return self.observe(state, params), state
+
+    def step(self, key: PRNGKeyArray, state: EnvState, action, params: EnvParams):
+        """`step_env`, then a reset where the episode ended (gymnax auto-reset)."""
+        obs, state_end, reward, terminated, truncated, info = self.step_env(key, state, action, params)
+        obs_reset, state_reset = self.reset(key, params)
+        done = terminated | truncated
+        state = jax.tree_util.tree_map(lambda a, b: jax.lax.select(done, a, b), state_reset, state_end)
+        info = dict(info, final_observation=obs)
+        return jax.lax.select(done, obs_reset, obs), state, reward, terminated, truncated, info
+
+    def step_env(self, key: PRNGKeyArray, state: EnvState, action, params: EnvParams):
+        """Advance one control interval with a = clip(action, 0, 1) held constant."""
+        del key  # the dynamics are deterministic
+        a = jnp.clip(jnp.asarray(action, jnp.float64), 0.0, 1.0)
+        plant = phys.advance_plant(state.plant, params.f_max * a, params.physics, params.dt, self.n_sub)
+        t = state.t + params.dt
+        new = EnvState(plant, state.task, t, state.steps + 1, a, state.rest_length)
+        reason = self.divergence(new, params)
+        terminated = reason > 0
+        truncated = (t >= params.horizon - 1e-9 * params.dt) & ~terminated
+        error_mm = self.tip_error(new, params) * 1e3
+        # A diverged plant is kept as it was, so nothing non-finite leaks out.
+        new = jax.tree_util.tree_map(lambda a, b: jnp.where(terminated, a, b),
+                                     eqx.tree_at(lambda s: (s.t, s.steps, s.last_action), state,
+                                                 (t, new.steps, a)), new)
+        effort = jnp.sum(a**2)
+        step_cost = jnp.where(terminated, params.error_cap, error_mm) + params.w_effort * effort
+        penalty = jnp.where(terminated, params.error_cap * jnp.maximum(params.horizon - t, 0.0), 0.0)
+        reward = -(step_cost * params.dt + penalty)
+        info = {
+            "tip_error_mm": jnp.where(terminated, jnp.nan, error_mm),
+            "effort": effort,
+            "termination_reason": reason,
+            "t": t,
+        }
+        return self.observe(new, params), new, reward, terminated, truncated, info
+
+    # ------------------------------------------------------------------ pieces
+    def tip_error(self, state: EnvState, params: EnvParams):
+        """|tip - desired tip| [m]."""
+        tip = phys.readout(state.plant, params.physics).tip
+        want, _ = tasks.desired(state.task, state.t, params.physics.phalange.length)
+        return jnp.sqrt(jnp.sum((tip - want) ** 2))
+
+    def divergence(self, state: EnvState, params: EnvParams) -> Int[Array, ""]:
+        """Index into `REASONS` of the first divergence test the state fails (0: none)."""
+        y = state.plant
+        finite = jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in jax.tree_util.tree_leaves(y)]))
+        safe = jax.tree_util.tree_map(lambda x: jnp.where(finite, x, 0.0), y)
+        r = phys.readout(safe, params.physics)
+        ratio = r.length / state.rest_length
+        tests = jnp.stack([
+            ~finite,
+            jnp.any(r.f_se > params.max_force),
+            jnp.any(safe.q_se < -params.max_slack),
+            jnp.any((ratio < params.length_range[0]) | (ratio > params.length_range[1])),
+            jnp.sqrt(jnp.sum(r.base**2)) > params.max_joint,
+        ])
+        return jnp.where(jnp.any(tests), jnp.argmax(tests) + 1, 0).astype(jnp.int32)
+
+    def observe(self, state: EnvState, params: EnvParams) -> Float[Array, " obs"]:
+        """Observation (OBS_SIZE,), float64, every block scaled to O(1):
+
+        [0:6]   R[:, 0], R[:, 1] (orientation, 6-D)        [6:9]   omega / 2 rad/s
+        [9:12]  (tip - upright tip) / 10 mm               [12:15] tip velocity / 0.05 m/s
+        [15:19] (tendon length - start length) / 5 mm     [19:23] length rate / 0.02 m/s
+        [23:27] MTU force F_SE / F_max                    [27:30] (desired - upright) / 10 mm
+        [30:33] desired velocity / 0.05 m/s               [33:42] desired at +50, 100, 200 ms
+        [42:46] last action a                             [46]    phase t / horizon
+
+        Clipped to +-OBS_LIMIT (reached only in violent transients).
+        """
+        ph = params.physics.phalange
+        r = phys.readout(state.plant, params.physics)
+        up = ph.tip
+        want, want_vel = tasks.desired(state.task, state.t, ph.length)
+        preview = [tasks.desired(state.task, state.t + d, ph.length)[0] for d in PREVIEW]
+        parts = [
+            r.rot[:, 0], r.rot[:, 1], r.omega / _OMEGA,
+            (r.tip - up) / _POS, r.tip_vel / _VEL,
+            (r.length - state.rest_length) / _LEN, r.length_rate / _LEN_RATE,
+            r.f_se / params.f_max,
+            (want - up) / _POS, want_vel / _VEL,
+            *[(p - up) / _POS for p in preview],
+            state.last_action, (state.t / params.horizon)[None],
+        ]
+        return jnp.clip(jnp.concatenate(parts), -OBS_LIMIT, OBS_LIMIT)
+
+
+@functools.cache
+def _default_params(env: PhalangeEnv) -> EnvParams:
+    return env.make_params()
+
+
+@dataclasses.dataclass(frozen=True)
+class PhalangeTrack(PhalangeEnv):
+    """Follow a desired tip path: flexion-extension, adduction-abduction or
+    circumduction, chosen per episode with randomised amplitude and timing; 6 s
+    episodes (time-compressed; `paper_params` gives the paper's 60 s / 70 s timing)."""
+
+    name = "PhalangeTrack"
+    default_horizon = 6.0
+
+    def default_ranges(self, kinds=(1.0, 1.0, 1.0)) -> tasks.TrackRanges:
+        f = lambda *x: jnp.asarray(x, dtype=jnp.float64)  # noqa: E731
+        return tasks.TrackRanges(
+            kind_probs=f(*kinds), amplitude=f(math.radians(15), math.radians(30)),
+            t_start=f(0.3, 1.0), rise=f(0.8, 1.5), dwell=f(0.5, 1.5), fall=f(0.8, 1.5),
+            radius=f(0.006, 0.010), rpm=f(12.0, 20.0),
+        )
+
+    def sample_task(self, key, ranges):
+        return tasks.sample_track(key, ranges)
+
+    def params_for(self, kind: str, physics: Params | None = None, **overrides) -> EnvParams:
+        """Default params with one motion kind only ('flexion', 'adduction', 'circumduction')."""
+        probs = [1.0 if k == kind else 0.0 for k in tasks.KIND_NAMES[:3]]
+        if sum(probs) != 1.0:
+            raise ValueError(f"kind: expected one of {tasks.KIND_NAMES[:3]}, got {kind!r}")
+        return self.make_params(physics, ranges=self.default_ranges(probs), **overrides)
+
+    def paper_params(self, kind: str, physics: Params | None = None, **overrides) -> EnvParams:
+        """The paper's timing (Sec. 4): motion from 10 s, rise 10 s, dwell 20 s, fall
+        10 s, amplitude pi/6, 60 s episodes; circumduction one 1 rpm cone of r_c = 10 mm
+        in 70 s. (Episodes start settled, so the first 10 s are a plain hold.)"""
+        p = self.params_for(kind, physics, horizon=70.0 if kind == "circumduction" else 60.0,
+                            **overrides)
+        f = lambda *x: jnp.asarray(x, dtype=jnp.float64)  # noqa: E731
+        r = eqx.tree_at(lambda r: (r.amplitude, r.t_start, r.rise, r.dwell, r.fall, r.radius, r.rpm),
+                        p.ranges, (f(math.pi / 6, math.pi / 6), f(10.0, 10.0), f(10.0, 10.0),
+                                   f(20.0, 20.0), f(10.0, 10.0), f(0.01, 0.01), f(1.0, 1.0)))
+        return eqx.tree_at(lambda q: q.ranges, p, r)
+
+
+@dataclasses.dataclass(frozen=True)
+class PhalangeReach(PhalangeEnv):
+    """Reach and hold a random target orientation inside the reachable cone (5-30 deg
+    from upright, any azimuth); 4 s episodes, the target shown from t = 0."""
+
+    name = "PhalangeReach"
+    default_horizon = 4.0
+
+    def default_ranges(self) -> tasks.ReachRanges:
+        f = lambda *x: jnp.asarray(x, dtype=jnp.float64)  # noqa: E731
+        return tasks.ReachRanges(tilt=f(math.radians(5), math.radians(30)),
+                                 azimuth=f(0.0, 2 * math.pi), rise=f(0.5, 0.5))
+
+    def sample_task(self, key, ranges):
+        return tasks.sample_reach(key, ranges)
+
+
+ENVS = {"PhalangeTrack": PhalangeTrack, "PhalangeReach": PhalangeReach}

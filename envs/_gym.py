@@ -1,0 +1,168 @@
+"""Gymnasium adapters: a thin `gymnasium.Env` and a `vmap`-backed `VectorEnv`.
+
+Both hold only a PRNG key, the functional env state and the params, and call the
+jitted functional `reset`/`step` (gymnax `wrappers/gym.py` style), so their
+trajectories are the functional env's exactly. Actions: float arrays of shape (4,)
+(or (num_envs, 4)); NaN or inf raises `ValueError`; values outside [0, 1] are clipped
+(the functional env clips the same way). Observations are float64, like the env.
+Keys: `reset(seed=s)` seeds `np_random`, and the episode key is
+`reset_key(np_random)`; the step keys are split from it, so a seed fixes everything.
+"""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import jax
+import jax.numpy as jnp
+import numpy as np
+from gymnasium import spaces
+from gymnasium.vector import AutoresetMode, VectorEnv
+from gymnasium.vector.utils import batch_space
+
+from ._env import ENVS, OBS_LIMIT, REASONS
+
+
+def reset_key(np_random: np.random.Generator) -> jax.Array:
+    """The JAX key of an episode, drawn from the Gymnasium generator."""
+    return jax.random.PRNGKey(int(np_random.integers(0, 2**62)))
+
+
+def _spaces(env):
+    obs = spaces.Box(-OBS_LIMIT, OBS_LIMIT, (env.obs_size,), np.float64)
+    act = spaces.Box(0.0, 1.0, (env.num_actions,), np.float64)
+    return obs, act
+
+
+def _checked(action, shape) -> np.ndarray:
+    a = np.asarray(action, dtype=np.float64)
+    if a.shape != shape:
+        raise ValueError(f"action: expected shape {shape}, got {a.shape}")
+    if not np.isfinite(a).all():
+        raise ValueError(f"action: must be finite, got {a.tolist()}")
+    return np.clip(a, 0.0, 1.0)
+
+
+def _make(task: str, params, overrides):
+    if task not in ENVS:
+        raise ValueError(f"task: expected one of {sorted(ENVS)}, got {task!r}")
+    env = ENVS[task]()
+    if params is None:
+        params = env.make_params(**overrides) if overrides else env.default_params
+    return env, params
+
+
+class PhalangeGymEnv(gym.Env):
+    """One functional env behind the Gymnasium API (`gymnasium.make("jaxphal/...-v0")`).
+
+    Keyword arguments: `task` ("PhalangeTrack" | "PhalangeReach"), `render_mode`
+    (None | "rgb_array" | "human"), `params` (an `EnvParams`), or overrides of
+    `make_params` (e.g. `dt=0.005`, `horizon=8.0`).
+    """
+
+    metadata = {"render_modes": ["rgb_array", "human"], "render_fps": 25}
+
+    def __init__(self, task: str = "PhalangeTrack", render_mode: str | None = None, params=None,
+                 **overrides):
+        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
+            raise ValueError(f"render_mode: expected one of {self.metadata['render_modes']}, got {render_mode!r}")
+        self.env, self.params = _make(task, params, overrides)
+        self.observation_space, self.action_space = _spaces(self.env)
+        self.render_mode = render_mode
+        self._reset = jax.jit(self.env.reset)
+        self._step = jax.jit(self.env.step_env)
+        self._key = None
+        self.state = None
+        self._renderer = None
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        super().reset(seed=seed)
+        self._key, k = jax.random.split(reset_key(self.np_random))
+        obs, self.state = self._reset(k, self.params)
+        return np.array(obs), {"t": 0.0}
+
+    def step(self, action):
+        if self.state is None:
+            raise RuntimeError("step() before reset()")
+        a = _checked(action, self.action_space.shape)
+        self._key, k = jax.random.split(self._key)
+        obs, self.state, reward, term, trunc, info = self._step(k, self.state, jnp.asarray(a), self.params)
+        info = {
+            "tip_error_mm": float(info["tip_error_mm"]),
+            "effort": float(info["effort"]),
+            "termination_reason": REASONS[int(info["termination_reason"])],
+            "t": float(info["t"]),
+        }
+        if self.render_mode == "human":
+            self.render()
+        return np.array(obs), float(reward), bool(term), bool(trunc), info
+
+    def render(self):
+        if self.render_mode is None:
+            gym.logger.warn("render() without a render_mode; pass render_mode='rgb_array' to make()")
+            return None
+        if self.state is None:
+            raise RuntimeError("render() before reset()")
+        from ._render import Renderer
+
+        if self._renderer is None:
+            self._renderer = Renderer(self.render_mode)
+        return self._renderer.draw(self.env, self.state, self.params)
+
+    def close(self):
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
+
+
+class PhalangeVectorEnv(VectorEnv):
+    """`num_envs` functional envs stepped by one jitted `vmap`
+    (`gymnasium.make_vec(id, num_envs=N, vectorization_mode="vector_entry_point")`).
+
+    Auto-reset in the same step (`AutoresetMode.SAME_STEP`): where an episode ends
+    the returned observation is the next episode's first, and `infos["final_obs"]`
+    (masked by `infos["_final_obs"]`) holds the last one.
+    """
+
+    metadata = {"autoreset_mode": AutoresetMode.SAME_STEP, "render_modes": []}
+
+    def __init__(self, num_envs: int = 1, task: str = "PhalangeTrack", params=None, **overrides):
+        if int(num_envs) < 1:
+            raise ValueError(f"num_envs: must be >= 1, got {num_envs}")
+        self.num_envs = int(num_envs)
+        self.env, self.params = _make(task, params, overrides)
+        self.single_observation_space, self.single_action_space = _spaces(self.env)
+        self.observation_space = batch_space(self.single_observation_space, self.num_envs)
+        self.action_space = batch_space(self.single_action_space, self.num_envs)
+        self.render_mode = None
+        self._reset = jax.jit(jax.vmap(self.env.reset, (0, None)))
+        self._step = jax.jit(self._step_split)
+        self._key = None
+        self.state = None
+
+    def _step_split(self, key, state, actions, params):
+        key, sub = jax.random.split(key)
+        keys = jax.random.split(sub, self.num_envs)
+        out = jax.vmap(self.env.step, (0, 0, 0, None))(keys, state, actions, params)
+        return key, out
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        super().reset(seed=seed)
+        self._key, k = jax.random.split(reset_key(self.np_random))
+        obs, self.state = self._reset(jax.random.split(k, self.num_envs), self.params)
+        return np.array(obs), {}
+
+    def step(self, actions):
+        if self.state is None:
+            raise RuntimeError("step() before reset()")
+        a = _checked(actions, self.action_space.shape)
+        self._key, (obs, self.state, reward, term, trunc, info) = self._step(
+            self._key, self.state, jnp.asarray(a), self.params)
+        term, trunc = np.array(term), np.array(trunc)
+        done = term | trunc
+        every = np.ones(self.num_envs, bool)
+        infos = {
+            "tip_error_mm": np.array(info["tip_error_mm"]), "_tip_error_mm": every,
+            "termination_reason": np.array(info["termination_reason"]), "_termination_reason": every,
+            "final_obs": np.array(info["final_observation"]), "_final_obs": done,
+        }
+        return np.array(obs), np.array(reward), term, trunc, infos

@@ -1,0 +1,128 @@
+"""Baseline policies for the functional envs, and a batched rollout to score them.
+
+A policy is a pair of pure functions (gymnax/optax style):
+
+    pstate = policy.init(params)
+    action, pstate = policy.act(key, pstate, obs, env_state, params)
+
+`pd_cns(...)` is the paper's virtual CNS (MODEL.md Secs. 4 and 6): a virtual phalange,
+identical to the real one, whose tip is driven along the planned path, and one PD
+muscle-tendon controller per MTU, F_CF,i = max(0, K_P eps_i + R_D eps_i' + F_PT) with
+eps_i = (real - virtual) tendon length (eq. 17; the integral of eps_i' from equal
+lengths). It reads the real tendon lengths and rates from the observation, and the plan
+from the env state (the CNS knows what it intends). The paper's gains need a control
+interval of 1 ms or less: K_P = 6.7e3 N/m closes a loop of ~500 rad/s through the free
+joint, which a 10 ms zero-order hold destabilises (see the README).
+"""
+
+from __future__ import annotations
+
+from typing import Any, Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from . import _env, _physics as phys, _tasks as tasks
+
+
+class Policy(NamedTuple):
+    init: Callable[[Any], Any]
+    act: Callable[..., tuple[jax.Array, Any]]
+    name: str = "policy"
+
+
+def zero() -> Policy:
+    """No activation at all (a = 0: every MTU relaxes)."""
+    return Policy(lambda params: (), lambda key, ps, obs, s, params: (jnp.zeros(4), ps), "zero")
+
+
+def random_uniform() -> Policy:
+    """a ~ U[0, 1]^4, a fresh draw every control interval."""
+    def act(key, ps, obs, s, params):
+        return jax.random.uniform(key, (4,), dtype=jnp.float64), ps
+
+    return Policy(lambda params: (), act, "random")
+
+
+def pretension() -> Policy:
+    """Hold every MTU at the pre-tension F_PT (the start equilibrium)."""
+    def act(key, ps, obs, s, params):
+        return jnp.full(4, params.physics.controller.pretension / params.f_max), ps
+
+    return Policy(lambda params: (), act, "pretension")
+
+
+class CNSState(NamedTuple):
+    virtual: phys.VirtualState
+    t: jax.Array  # [s]
+
+
+def pd_cns(kp: float | None = None, rd: float | None = None, n_sub: int = 1) -> Policy:
+    """The paper's virtual CNS as a policy. Gains K_P [N/m], R_D [N s/m] default to
+    `params.physics.controller`; the virtual phalange is advanced with ROS2 (`n_sub`
+    substeps per control interval) along `tasks.plan`."""
+
+    def init(params):
+        return CNSState(phys.rest_virtual(params.physics), jnp.zeros(()))
+
+    def act(key, ps: CNSState, obs, s: _env.EnvState, params):
+        ph = params.physics
+        fresh = init(params)  # a new episode (also after an auto-reset)
+        ps = jax.tree_util.tree_map(lambda a, b: jnp.where(s.steps == 0, a, b), fresh, ps)
+        ctl = ph.controller
+        k_p = ctl.kp if kp is None else kp
+        r_d = ctl.rd if rd is None else rd
+        length = s.rest_length + obs[15:19] * _env._LEN
+        rate = obs[19:23] * _env._LEN_RATE
+        v_len, v_rate = phys.virtual_tendons(ps.virtual, ph)
+        f_cf = jnp.maximum(k_p * (length - v_len) + r_d * (rate - v_rate) + ctl.pretension, 0.0)
+        v_cmd = lambda t: tasks.plan(s.task, t, ph.phalange.length, projected=True)[1]  # noqa: E731
+        virtual = phys.advance_virtual(ps.virtual, v_cmd, ps.t, ph, params.dt, n_sub)
+        return f_cf / params.f_max, CNSState(virtual, ps.t + params.dt)
+
+    return Policy(init, act, "pd_cns")
+
+
+BASELINES = {"pd_cns": pd_cns, "zero": zero, "random": random_uniform, "pretension": pretension}
+
+
+def rollout(env, policy: Policy, params, key, num_envs: int, num_steps: int | None = None):
+    """Run `num_envs` episodes (one per key split) for `num_steps` control intervals
+    (default: one horizon) with `step_env` (no auto-reset; a finished episode's later
+    steps are masked out). Returns dict of arrays: per-env `return`, `length`,
+    `terminated`, `reason`, `mean_tip_error_mm`, and the per-step `tip` and `desired`
+    positions of env 0."""
+    if num_steps is None:
+        num_steps = int(round(float(params.horizon) / float(params.dt)))
+    keys = jax.random.split(key, num_envs)
+
+    def one(key):
+        k_reset, k_run = jax.random.split(key)
+        obs, s = env.reset(k_reset, params)
+        ps = policy.init(params)
+
+        def body(carry, k):
+            obs, s, ps, done = carry
+            ka, ks = jax.random.split(k)
+            a, ps = policy.act(ka, ps, obs, s, params)
+            obs2, s2, r, te, tr, info = env.step_env(ks, s, a, params)
+            live = ~done
+            out = dict(reward=jnp.where(live, r, 0.0), live=live, terminated=te & live,
+                       reason=jnp.where(live, info["termination_reason"], 0),
+                       err=jnp.where(live & ~te, info["tip_error_mm"], 0.0),
+                       tip=phys.readout(s2.plant, params.physics).tip,
+                       desired=tasks.desired(s2.task, s2.t, params.physics.phalange.length)[0])
+            return (obs2, s2, ps, done | te | tr), out
+
+        _, out = jax.lax.scan(body, (obs, s, ps, jnp.zeros((), bool)), jax.random.split(k_run, num_steps))
+        n_ok = jnp.sum(out["live"] & ~out["terminated"])
+        return dict(
+            **{"return": jnp.sum(out["reward"])}, length=jnp.sum(out["live"]),
+            terminated=jnp.any(out["terminated"]), reason=jnp.max(out["reason"]),
+            mean_tip_error_mm=jnp.sum(out["err"]) / jnp.maximum(n_ok, 1),
+            tip=out["tip"], desired=out["desired"],
+        )
+
+    res = jax.jit(jax.vmap(one))(keys)
+    res["tip"], res["desired"] = res["tip"][0], res["desired"][0]
+    return res

@@ -1,0 +1,1 @@
+"""Training agents on the jaxphal learning environments (PPO in equinox + optax)."""

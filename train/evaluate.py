@@ -1,0 +1,130 @@
+"""Score a trained agent next to the baselines on fixed seeds.
+
+    python -m train.evaluate --checkpoint runs/track/checkpoint.eqx [--episodes 16]
+
+Every policy runs the same episodes (the same reset keys, so the same tasks) of the
+checkpoint's env with its default params: the trained PPO agent (mean action), the
+paper's PD CNS (`envs.policies.pd_cns`, gains of the env's physics config), zero,
+uniform random, and holding the pre-tension. Prints a table (mean and standard
+deviation of the return, mean tip error over the steps before any termination,
+fraction of episodes terminated) and with --json writes it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import jax
+import numpy as np
+
+import envs
+from envs import policies
+from jaxphal._io import write_atomic, write_json
+
+
+def evaluate(env, params, agents: dict, episodes: int = 16, seed: int = 0,
+             baselines=("pd_cns", "zero", "random", "pretension")) -> dict:
+    """{policy name: {return_mean, return_std, tip_error_mm, terminated, episodes}}."""
+    pols = dict(agents)
+    pols.update({name: policies.BASELINES[name]() for name in baselines})
+    key = jax.random.PRNGKey(seed)
+    rows = {}
+    for name, pol in pols.items():
+        res = policies.rollout(env, pol, params, key, episodes)
+        ret = np.asarray(res["return"])
+        rows[name] = {
+            "return_mean": float(ret.mean()), "return_std": float(ret.std()),
+            "tip_error_mm": float(np.asarray(res["mean_tip_error_mm"]).mean()),
+            "terminated": float(np.asarray(res["terminated"]).mean()),
+            "episodes": episodes,
+        }
+    return rows
+
+
+def print_table(rows: dict, title: str) -> None:
+    print(f"\n== {title}")
+    print(f"{'policy':12s} {'return':>18s} {'tip error [mm]':>15s} {'terminated':>11s}")
+    for name, r in rows.items():
+        print(f"{name:12s} {r['return_mean']:10.2f} ± {r['return_std']:6.2f} "
+              f"{r['tip_error_mm']:15.3f} {r['terminated']:10.0%}")
+
+
+def learning_curve(history, path, title="PPO", baselines: dict | None = None) -> None:
+    """Episode return against env steps (and the baselines as lines), PNG via Agg."""
+    from matplotlib.figure import Figure
+
+    steps = np.array([h["env_steps"] for h in history], float)
+    ret = np.array([h["episode_return"] for h in history], float)
+    fig = Figure(figsize=(6, 3.6), dpi=110)
+    ax = fig.add_subplot()
+    ok = np.isfinite(ret)
+    ax.plot(steps[ok] / 1e6, ret[ok], color="0.7", lw=0.8, label="per iteration")
+    if ok.sum() > 5:
+        k = max(1, ok.sum() // 30)
+        smooth = np.convolve(ret[ok], np.ones(k) / k, mode="valid")
+        ax.plot(steps[ok][k - 1:] / 1e6, smooth, color="C0", lw=2, label=f"PPO (mean of {k})")
+    for i, (name, value) in enumerate((baselines or {}).items()):
+        ax.axhline(value, ls="--", color=f"C{i + 1}", lw=1, label=name)
+    ax.set_xlabel("env steps [millions]")
+    ax.set_ylabel("episode return")
+    ax.set_yscale("symlog", linthresh=10)
+    ax.set_title(title)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8, loc="lower right")
+    fig.tight_layout()
+    import io
+
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png")
+    write_atomic(path, buf.getvalue())
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message):
+        sys.stderr.write(f"{self.prog}: error: {message}\n")
+        raise SystemExit(2)
+
+
+def main(argv=None) -> int:
+    p = _Parser(prog="python -m train.evaluate", description=__doc__.split("\n\n")[0])
+    p.add_argument("--checkpoint", help="checkpoint.eqx written by train.ppo (omit: baselines only)")
+    p.add_argument("--env", choices=sorted(envs.ENVS), help="env (default: the checkpoint's)")
+    p.add_argument("--episodes", type=int, default=16)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--json", help="write the table here")
+    p.add_argument("--curve", help="write the learning curve (with baselines) here, e.g. docs/x.png")
+    args = p.parse_args(argv)
+    if args.episodes <= 0:
+        p.error(f"--episodes: must be > 0, got {args.episodes}")
+    agents, meta = {}, None
+    if args.checkpoint:
+        from . import _agent
+
+        path = Path(args.checkpoint)
+        if not path.is_file() or not path.with_suffix(".json").is_file():
+            p.error(f"--checkpoint: {path} (and {path.with_suffix('.json').name}) not found")
+        try:
+            model, meta = _agent.load(path)
+        except Exception as e:  # noqa: BLE001  (a corrupt or foreign file)
+            p.error(f"--checkpoint: {path}: cannot load ({type(e).__name__}: {e})")
+        agents["ppo"] = _agent.as_policy(model)
+    name = args.env or (meta["ppo"]["env"] if meta else None)
+    if name is None:
+        p.error("--env: required without --checkpoint")
+    env = envs.ENVS[name]()
+    rows = evaluate(env, env.default_params, agents, episodes=args.episodes, seed=args.seed)
+    print_table(rows, f"{name}: {args.episodes} episodes, seed {args.seed}")
+    if args.json:
+        write_json(args.json, rows)
+    if args.curve:
+        if meta is None:
+            p.error("--curve: needs --checkpoint")
+        learning_curve(meta["history"], args.curve, title=f"PPO on {name}",
+                       baselines={k: v["return_mean"] for k, v in rows.items() if k != "ppo"})
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

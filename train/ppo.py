@@ -1,0 +1,300 @@
+"""PPO on the JAX-native phalange envs (equinox + optax, one jitted iteration).
+
+    python -m train.ppo --env PhalangeTrack --out runs/track
+
+Each iteration steps `--num-envs` environments for `--rollout` control intervals
+inside one `lax.scan` (the functional env's auto-reset), computes GAE advantages
+(truncated episodes bootstrap from `info["final_observation"]`, terminated ones do
+not), and takes `--epochs` x `--minibatches` clipped-PPO steps (optax:
+clip_by_global_norm, then adam). Writes into --out: checkpoint.eqx/.json (every
+--checkpoint-every iterations and at the end, atomically; --resume continues from
+it), metrics.csv, learning_curve.png and eval.json (the agent next to the PD CNS,
+zero and random policies on fixed seeds).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+import time
+from pathlib import Path
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+import envs
+from jaxphal._io import write_atomic, write_json
+
+from . import _agent
+
+
+@dataclasses.dataclass(frozen=True)
+class PPOConfig:
+    env: str = "PhalangeTrack"
+    total_steps: int = 3_000_000  # env steps (control intervals, all envs together)
+    num_envs: int = 128
+    rollout: int = 32
+    epochs: int = 4
+    minibatches: int = 4
+    gamma: float = 0.99
+    gae_lambda: float = 0.95
+    clip: float = 0.2
+    vf_coef: float = 0.5
+    ent_coef: float = 0.0
+    lr: float = 3e-4
+    max_grad_norm: float = 0.5
+    reward_scale: float = 10.0  # rewards x reward_scale / (10 dt): O(1) per step
+    hidden: int = 128
+    seed: int = 0
+
+    @property
+    def iterations(self) -> int:
+        return max(1, self.total_steps // (self.num_envs * self.rollout))
+
+
+class Carry(eqx.Module):
+    obs: jax.Array
+    state: envs.EnvState
+    ep_return: jax.Array  # running (unscaled) return of each env's episode
+
+
+def make(cfg: PPOConfig, env=None, params=None):
+    """(init, iteration) for `cfg`: init(key) -> (model, opt_state, carry);
+    iteration(model, opt_state, carry, key) -> (..., stats), jitted."""
+    env = envs.ENVS[cfg.env]() if env is None else env
+    params = env.default_params if params is None else params
+    acfg = _agent.AgentConfig(obs_size=env.obs_size, num_actions=env.num_actions, hidden=cfg.hidden)
+    opt = optax.chain(optax.clip_by_global_norm(cfg.max_grad_norm), optax.adam(cfg.lr))
+    scale = cfg.reward_scale / (10.0 * params.dt)
+    batch = cfg.num_envs * cfg.rollout
+    mb = batch // cfg.minibatches
+
+    def init(key):
+        k_model, k_env = jax.random.split(key)
+        model = _agent.ActorCritic(acfg, k_model)
+        obs, state = jax.vmap(env.reset, (0, None))(jax.random.split(k_env, cfg.num_envs), params)
+        model = eqx.tree_at(lambda m: m.norm, model, model.norm.update(obs))
+        opt_state = opt.init(eqx.filter(model, eqx.is_inexact_array))
+        return model, opt_state, Carry(obs, state, jnp.zeros(cfg.num_envs))
+
+    def rollout(model, carry: Carry, key):
+        def body(c: Carry, k):
+            k_act, k_env = jax.random.split(k)
+            mean, value, log_std = jax.vmap(model)(c.obs)
+            raw = mean + jnp.exp(log_std) * jax.random.normal(k_act, mean.shape, mean.dtype)
+            logp = _agent.log_prob(mean, log_std, raw)
+            action = jnp.clip(raw.astype(jnp.float64), 0.0, 1.0)
+            obs, state, reward, term, trunc, info = jax.vmap(env.step, (0, 0, 0, None))(
+                jax.random.split(k_env, cfg.num_envs), c.state, action, params)
+            final_value = jax.vmap(model)(info["final_observation"])[1].astype(jnp.float64)
+            value = value.astype(jnp.float64)
+            ep_return = c.ep_return + reward
+            done = term | trunc
+            out = dict(obs=c.obs, raw=raw, logp=logp, value=value, reward=reward * scale,
+                       term=term, done=done, final_value=final_value,
+                       finished=jnp.where(done, ep_return, jnp.nan),
+                       error=info["tip_error_mm"])
+            return Carry(obs, state, jnp.where(done, 0.0, ep_return)), out
+
+        return jax.lax.scan(body, carry, jax.random.split(key, cfg.rollout))
+
+    def advantages(traj, last_value):
+        # Bootstrap: next value is the next obs's, or the final obs's when truncated,
+        # or 0 when terminated.
+        next_value = jnp.concatenate([traj["value"][1:], last_value[None]])
+        next_value = jnp.where(traj["done"], jnp.where(traj["term"], 0.0, traj["final_value"]), next_value)
+        delta = traj["reward"] + cfg.gamma * next_value - traj["value"]
+
+        def back(gae, x):
+            d, done = x
+            gae = d + cfg.gamma * cfg.gae_lambda * jnp.where(done, 0.0, gae)
+            return gae, gae
+
+        _, adv = jax.lax.scan(back, jnp.zeros_like(last_value), (delta, traj["done"]), reverse=True)
+        return adv, adv + traj["value"]
+
+    def loss_fn(model, b):
+        mean, value, log_std = jax.vmap(model)(b["obs"])
+        logp = _agent.log_prob(mean, log_std, b["raw"])
+        ratio = jnp.exp(logp - b["logp"])
+        adv = (b["adv"] - b["adv"].mean()) / (b["adv"].std() + 1e-8)
+        pg = -jnp.mean(jnp.minimum(ratio * adv, jnp.clip(ratio, 1 - cfg.clip, 1 + cfg.clip) * adv))
+        vf = 0.5 * jnp.mean((value - b["ret"]) ** 2)
+        entropy = jnp.sum(log_std + 0.5 * jnp.log(2 * jnp.pi * jnp.e))
+        return pg + cfg.vf_coef * vf - cfg.ent_coef * entropy, (pg, vf)
+
+    @eqx.filter_jit
+    def iteration(model, opt_state, carry, key):
+        k_roll, k_perm = jax.random.split(key)
+        carry, traj = rollout(model, carry, k_roll)
+        last_value = jax.vmap(model)(carry.obs)[1].astype(jnp.float64)
+        adv, ret = advantages(traj, last_value)
+        flat = {k: v.reshape(batch, *v.shape[2:]) for k, v in
+                dict(obs=traj["obs"], raw=traj["raw"], logp=traj["logp"], adv=adv, ret=ret).items()}
+        flat = jax.tree_util.tree_map(lambda x: x.astype(_agent.DTYPE) if x.dtype == jnp.float64 else x, flat)
+
+        dynamic, static = eqx.partition(model, eqx.is_array)
+
+        def epoch(c, k):
+            perm = jax.random.permutation(k, batch)
+
+            def minibatch(c, idx):
+                d, o = c
+                m = eqx.combine(d, static)
+                b = {key_: v[idx] for key_, v in flat.items()}
+                (loss, (pg, vf)), grads = eqx.filter_value_and_grad(loss_fn, has_aux=True)(m, b)
+                grads = eqx.tree_at(lambda g: g.norm, grads, replace_fn=lambda n: jax.tree_util.tree_map(jnp.zeros_like, n))
+                updates, o = opt.update(grads, o, eqx.filter(m, eqx.is_inexact_array))
+                return (eqx.filter(eqx.apply_updates(m, updates), eqx.is_array), o), (pg, vf)
+
+            return jax.lax.scan(minibatch, c, perm.reshape(cfg.minibatches, mb))
+
+        (dynamic, opt_state), (pg, vf) = jax.lax.scan(
+            epoch, (dynamic, opt_state), jax.random.split(k_perm, cfg.epochs))
+        model = eqx.combine(dynamic, static)
+        # Update the observation normaliser after the gradient steps (frozen in them).
+        model = eqx.tree_at(lambda m: m.norm, model, model.norm.update(flat["obs"].astype(jnp.float64)))
+        finished = traj["finished"]
+        stats = dict(
+            episodes=jnp.sum(jnp.isfinite(finished)),
+            return_sum=jnp.nansum(finished),
+            terminated=jnp.sum(traj["term"]),
+            tip_error_mm=jnp.nanmean(traj["error"]),
+            pg_loss=pg.mean(), vf_loss=vf.mean(), std=jnp.exp(model.log_std).mean(),
+        )
+        return model, opt_state, carry, stats
+
+    return env, params, acfg, init, iteration
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message):  # one line, exit 2 (like jaxphal's CLI)
+        sys.stderr.write(f"{self.prog}: error: {message}\n")
+        raise SystemExit(2)
+
+
+def _positive(kind):
+    def parse(text):
+        try:
+            v = kind(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected a {kind.__name__}, got {text!r}") from None
+        if not v > 0:
+            raise argparse.ArgumentTypeError(f"must be > 0, got {text}")
+        return v
+
+    return parse
+
+
+def parser() -> argparse.ArgumentParser:
+    d = PPOConfig()
+    p = _Parser(prog="python -m train.ppo", description=__doc__.split("\n\n")[0])
+    p.add_argument("--env", choices=sorted(envs.ENVS), default=d.env)
+    p.add_argument("--out", required=True, help="output directory, e.g. runs/track")
+    p.add_argument("--steps", type=_positive(int), default=d.total_steps, help="total env steps")
+    p.add_argument("--num-envs", type=_positive(int), default=d.num_envs)
+    p.add_argument("--rollout", type=_positive(int), default=d.rollout)
+    p.add_argument("--lr", type=_positive(float), default=d.lr)
+    p.add_argument("--hidden", type=_positive(int), default=d.hidden)
+    p.add_argument("--seed", type=int, default=d.seed)
+    p.add_argument("--checkpoint-every", type=_positive(int), default=50, metavar="ITERS")
+    p.add_argument("--eval-episodes", type=int, default=16, help="0: skip the final evaluation")
+    p.add_argument("--resume", action="store_true", help="continue from --out/checkpoint.eqx")
+    p.add_argument("--no-progress", action="store_true", help="no tqdm bar")
+    return p
+
+
+def train(cfg: PPOConfig, out: Path, *, resume=False, checkpoint_every=50, progress=True,
+          eval_episodes=16) -> dict:
+    """Run PPO for `cfg`; returns the metrics history and the final model."""
+    from tqdm.auto import tqdm
+
+    env, params, acfg, init, iteration = make(cfg)
+    key = jax.random.PRNGKey(cfg.seed)
+    k_init, key = jax.random.split(key)
+    model, opt_state, carry = init(k_init)
+    history, start = [], 0
+    ckpt = out / "checkpoint.eqx"
+    if resume:
+        if not ckpt.exists():
+            raise FileNotFoundError(f"{ckpt}: no checkpoint to resume from")
+        model, meta = _agent.load(ckpt)
+        if meta["ppo"] != dataclasses.asdict(cfg):
+            raise ValueError(f"{ckpt}: trained with different settings; resume with the same ones")
+        opt_state = opt_state_from(meta, model, cfg)
+        start, history = meta["iteration"], meta["history"]
+    t0 = time.perf_counter()
+    bar = tqdm(range(start, cfg.iterations), initial=start, total=cfg.iterations,
+               disable=not progress, unit="it", desc=cfg.env)
+
+    def meta(i):
+        return {"ppo": dataclasses.asdict(cfg), "agent": dataclasses.asdict(acfg), "iteration": i,
+                "history": history}
+
+    for i in bar:
+        model, opt_state, carry, stats = iteration(model, opt_state, carry, jax.random.fold_in(key, i))
+        s = {k: float(v) for k, v in stats.items()}
+        row = {"iteration": i + 1, "env_steps": (i + 1) * cfg.num_envs * cfg.rollout,
+               "wall_s": time.perf_counter() - t0 + (history[-1]["wall_s"] if history and start else 0.0),
+               "episode_return": s["return_sum"] / s["episodes"] if s["episodes"] else float("nan"),
+               **{k: s[k] for k in ("episodes", "terminated", "tip_error_mm", "pg_loss", "vf_loss", "std")}}
+        history.append(row)
+        bar.set_postfix(ret=f"{row['episode_return']:.2f}", err=f"{row['tip_error_mm']:.2f}mm")
+        if (i + 1) % checkpoint_every == 0 or i + 1 == cfg.iterations:
+            _agent.save(ckpt, model, meta(i + 1))
+    bar.close()
+    _write_metrics(out, history)
+    from .evaluate import learning_curve
+
+    learning_curve(history, out / "learning_curve.png", title=f"PPO on {cfg.env}")
+    result = {"history": history, "model": model}
+    if eval_episodes > 0:
+        from .evaluate import evaluate, print_table
+
+        rows = evaluate(env, params, {"ppo": _agent.as_policy(model)}, episodes=eval_episodes)
+        print_table(rows, f"{cfg.env}: {eval_episodes} episodes, seed 0")
+        write_json(out / "eval.json", rows)
+        result["eval"] = rows
+    return result
+
+
+def opt_state_from(meta, model, cfg):
+    """A fresh optimiser state on resume (Adam moments are not checkpointed)."""
+    opt = optax.chain(optax.clip_by_global_norm(cfg.max_grad_norm), optax.adam(cfg.lr))
+    return opt.init(eqx.filter(model, eqx.is_inexact_array))
+
+
+def _write_metrics(out: Path, history) -> None:
+    if not history:
+        return
+    cols = list(history[0])
+    lines = [",".join(cols)] + [",".join(f"{r[c]:.6g}" for c in cols) for r in history]
+    write_atomic(out / "metrics.csv", "\n".join(lines) + "\n")
+
+
+def main(argv=None) -> int:
+    args = parser().parse_args(argv)
+    cfg = PPOConfig(env=args.env, total_steps=args.steps, num_envs=args.num_envs,
+                    rollout=args.rollout, lr=args.lr, hidden=args.hidden, seed=args.seed)
+    if cfg.num_envs * cfg.rollout % cfg.minibatches:
+        parser().error(f"--num-envs x --rollout must be divisible by {cfg.minibatches}")
+    out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        parser().error(f"--out: {out} exists and is not a directory")
+    try:
+        train(cfg, out, resume=args.resume, checkpoint_every=args.checkpoint_every,
+              progress=not args.no_progress, eval_episodes=args.eval_episodes)
+    except (FileNotFoundError, ValueError) as e:
+        sys.stderr.write(f"python -m train.ppo: error: {e}\n")
+        return 2
+    print(json.dumps({"out": str(out), "checkpoint": str(out / "checkpoint.eqx")}))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
