@@ -175,7 +175,9 @@ class PhalangeEnv:
         del key  # the dynamics are deterministic
         a = jnp.clip(jnp.asarray(action, jnp.float64), 0.0, 1.0)
         plant = phys.advance_plant(state.plant, params.f_max * a, params.physics, params.dt, self.n_sub)
+        # (A non-finite action gives a non-finite plant: terminated, "non_finite".)
         t = state.t + params.dt
+        a = jnp.where(jnp.isfinite(a), a, 0.0)  # what the observation reports
         new = EnvState(plant, state.task, t, state.steps + 1, a, state.rest_length)
         reason = self.divergence(new, params)
         terminated = reason > 0

@@ -90,12 +90,23 @@ def log_prob(mean, log_std, raw):
     return jnp.sum(-0.5 * z**2 - log_std - 0.5 * jnp.log(2 * jnp.pi), axis=-1)
 
 
+def save_tree(path: str | Path, tree) -> None:
+    """The array leaves of `tree` (`eqx.tree_serialise_leaves`), written atomically."""
+    buf = io.BytesIO()
+    eqx.tree_serialise_leaves(buf, tree)
+    write_atomic(path, buf.getvalue())
+
+
+def load_tree(path: str | Path, like):
+    """`save_tree`'s file read into the structure of `like`."""
+    with open(path, "rb") as f:
+        return eqx.tree_deserialise_leaves(f, like)
+
+
 def save(path: str | Path, model: ActorCritic, meta: dict) -> None:
     """`path` (.eqx leaves) and `path`.json (config, metadata), each written atomically."""
     path = Path(path)
-    buf = io.BytesIO()
-    eqx.tree_serialise_leaves(buf, model)
-    write_atomic(path, buf.getvalue())
+    save_tree(path, model)
     write_atomic(path.with_suffix(".json"), json.dumps(meta, indent=2) + "\n")
 
 
@@ -104,9 +115,7 @@ def load(path: str | Path) -> tuple[ActorCritic, dict]:
     path = Path(path)
     meta = json.loads(path.with_suffix(".json").read_text())
     like = ActorCritic(AgentConfig(**meta["agent"]), jax.random.PRNGKey(0))
-    with open(path, "rb") as f:
-        model = eqx.tree_deserialise_leaves(f, like)
-    return model, meta
+    return load_tree(path, like), meta
 
 
 def as_policy(model: ActorCritic):

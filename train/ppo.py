@@ -6,10 +6,12 @@ Each iteration steps `--num-envs` environments for `--rollout` control intervals
 inside one `lax.scan` (the functional env's auto-reset), computes GAE advantages
 (truncated episodes bootstrap from `info["final_observation"]`, terminated ones do
 not), and takes `--epochs` x `--minibatches` clipped-PPO steps (optax:
-clip_by_global_norm, then adam). Writes into --out: checkpoint.eqx/.json (every
---checkpoint-every iterations and at the end, atomically; --resume continues from
-it), metrics.csv, learning_curve.png and eval.json (the agent next to the PD CNS,
-zero and random policies on fixed seeds).
+clip_by_global_norm, then adam with a linearly decaying learning rate). Writes into
+--out: checkpoint.eqx/.json and optimizer.eqx (every --checkpoint-every iterations and
+at the end, each atomically; --resume continues from them with the same settings: the
+weights, optimiser state and iteration count are restored, the episodes restart),
+metrics.csv, learning_curve.png and eval.json (the agent next to the PD CNS, zero,
+random and pre-tension policies on fixed seeds).
 """
 
 from __future__ import annotations
@@ -49,6 +51,8 @@ class PPOConfig:
     lr: float = 3e-4
     max_grad_norm: float = 0.5
     reward_scale: float = 10.0  # rewards x reward_scale / (10 dt): O(1) per step
+    reward_floor: float = -1000.0  # scaled rewards clipped below (termination penalties)
+    anneal_lr: bool = True  # linear decay of the learning rate to 0
     hidden: int = 128
     seed: int = 0
 
@@ -69,7 +73,7 @@ def make(cfg: PPOConfig, env=None, params=None):
     env = envs.ENVS[cfg.env]() if env is None else env
     params = env.default_params if params is None else params
     acfg = _agent.AgentConfig(obs_size=env.obs_size, num_actions=env.num_actions, hidden=cfg.hidden)
-    opt = optax.chain(optax.clip_by_global_norm(cfg.max_grad_norm), optax.adam(cfg.lr))
+    opt = optimiser(cfg)
     scale = cfg.reward_scale / (10.0 * params.dt)
     batch = cfg.num_envs * cfg.rollout
     mb = batch // cfg.minibatches
@@ -95,7 +99,7 @@ def make(cfg: PPOConfig, env=None, params=None):
             value = value.astype(jnp.float64)
             ep_return = c.ep_return + reward
             done = term | trunc
-            out = dict(obs=c.obs, raw=raw, logp=logp, value=value, reward=reward * scale,
+            out = dict(obs=c.obs, raw=raw, logp=logp, value=value, reward=jnp.maximum(reward * scale, cfg.reward_floor),
                        term=term, done=done, final_value=final_value,
                        finished=jnp.where(done, ep_return, jnp.nan),
                        error=info["tip_error_mm"])
@@ -226,7 +230,7 @@ def train(cfg: PPOConfig, out: Path, *, resume=False, checkpoint_every=50, progr
         model, meta = _agent.load(ckpt)
         if meta["ppo"] != dataclasses.asdict(cfg):
             raise ValueError(f"{ckpt}: trained with different settings; resume with the same ones")
-        opt_state = opt_state_from(meta, model, cfg)
+        opt_state = _agent.load_tree(out / "optimizer.eqx", opt_state)
         start, history = meta["iteration"], meta["history"]
     t0 = time.perf_counter()
     bar = tqdm(range(start, cfg.iterations), initial=start, total=cfg.iterations,
@@ -246,6 +250,7 @@ def train(cfg: PPOConfig, out: Path, *, resume=False, checkpoint_every=50, progr
         history.append(row)
         bar.set_postfix(ret=f"{row['episode_return']:.2f}", err=f"{row['tip_error_mm']:.2f}mm")
         if (i + 1) % checkpoint_every == 0 or i + 1 == cfg.iterations:
+            _agent.save_tree(out / "optimizer.eqx", opt_state)
             _agent.save(ckpt, model, meta(i + 1))
     bar.close()
     _write_metrics(out, history)
@@ -263,10 +268,12 @@ def train(cfg: PPOConfig, out: Path, *, resume=False, checkpoint_every=50, progr
     return result
 
 
-def opt_state_from(meta, model, cfg):
-    """A fresh optimiser state on resume (Adam moments are not checkpointed)."""
-    opt = optax.chain(optax.clip_by_global_norm(cfg.max_grad_norm), optax.adam(cfg.lr))
-    return opt.init(eqx.filter(model, eqx.is_inexact_array))
+def optimiser(cfg: PPOConfig):
+    """clip_by_global_norm, then Adam with a learning rate decaying linearly to 0 over
+    the run (per minibatch step) when `anneal_lr`."""
+    steps = cfg.iterations * cfg.epochs * cfg.minibatches
+    lr = optax.linear_schedule(cfg.lr, 0.0, steps) if cfg.anneal_lr else cfg.lr
+    return optax.chain(optax.clip_by_global_norm(cfg.max_grad_norm), optax.adam(lr))
 
 
 def _write_metrics(out: Path, history) -> None:

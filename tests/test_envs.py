@@ -1,0 +1,281 @@
+"""The learning environments: Gymnasium conformance, determinism, refusal of bad
+actions, divergence, parity (Gymnasium vs functional, env vs jaxphal.simulate, fixed-step
+integrator vs adaptive Kvaerno5), jit/vmap without retracing."""
+
+from __future__ import annotations
+
+import math
+
+import diffrax as dfx
+import equinox as eqx
+import gymnasium as gym
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from gymnasium.utils.env_checker import check_env
+
+import envs
+import jaxphal as jp
+from conftest import config_path
+from envs import _physics as phys
+from envs import policies
+
+# The PD CNS in the env (1 ms control, ROS2 plant) against jaxphal.simulate (Kvaerno5,
+# rtol 1e-6, continuous PD): the tip, over the whole time-compressed flexion. Measured
+# 0.002 mm; the same bound as the SciPy reference test of the simulator.
+PARITY_TIP_TOL_MM = 0.01
+# The env's default integrator (10 ms, 2 ROS2 substeps) against Kvaerno5 at rtol 1e-9 on
+# the same plant and the same held activations: tip error [mm] over a 0.5 s open-loop
+# run in which the tip moves 24 mm. Measured 0.011 mm.
+INTEGRATOR_TIP_TOL_MM = 0.02
+
+
+@pytest.fixture(scope="module")
+def track():
+    return envs.PhalangeTrack()
+
+
+@pytest.mark.parametrize("name", sorted(envs.IDS))
+def test_gymnasium_env_checker(name):
+    env = gym.make(envs.IDS[name], render_mode="rgb_array")
+    check_env(env.unwrapped)
+    env.reset(seed=0)
+    image = env.render()
+    assert image.dtype == np.uint8 and image.ndim == 3 and image.shape[2] == 3
+    assert image.std() > 0  # a drawing, not a blank canvas
+    env.close()
+
+
+def _episode(env, seed, actions):
+    obs, _ = env.reset(seed=seed)
+    out = [obs]
+    for a in actions:
+        obs, r, term, trunc, info = env.step(a)
+        out.append(np.append(obs, r))
+        if term or trunc:
+            break
+    return out
+
+
+def test_reset_seed_is_deterministic():
+    env = gym.make(envs.IDS["PhalangeReach"])
+    acts = np.random.default_rng(0).uniform(0, 0.3, (20, 4))
+    a, b = _episode(env, 7, acts), _episode(env, 7, acts)
+    assert all(np.array_equal(x, y) for x, y in zip(a, b, strict=True))
+    c = _episode(env, 8, acts)
+    assert not np.array_equal(a[0], c[0])  # another seed, another target
+
+
+@pytest.mark.parametrize("bad", [np.nan, np.inf, -np.inf])
+def test_non_finite_action_raises(bad):
+    env = gym.make(envs.IDS["PhalangeTrack"])
+    env.reset(seed=0)
+    with pytest.raises(ValueError, match="finite"):
+        env.step(np.array([0.1, bad, 0.1, 0.1]))
+    venv = envs.PhalangeVectorEnv(2)
+    venv.reset(seed=0)
+    with pytest.raises(ValueError, match="finite"):
+        venv.step(np.array([[0.1] * 4, [0.1, 0.1, bad, 0.1]]))
+
+
+def test_out_of_range_actions_are_clipped():
+    env = envs.PhalangeGymEnv()
+    a_obs = [env.reset(seed=1)[0]] + [env.step(np.array([2.0, -1.0, 0.5, 7.0]))[0] for _ in range(3)]
+    b_obs = [env.reset(seed=1)[0]] + [env.step(np.array([1.0, 0.0, 0.5, 1.0]))[0] for _ in range(3)]
+    assert all(np.array_equal(x, y) for x, y in zip(a_obs, b_obs, strict=True))
+    assert np.array_equal(a_obs[-1][42:46], [1.0, 0.0, 0.5, 1.0])  # the applied action
+
+
+def test_gymnasium_matches_functional(track):
+    """Same seed and actions: the adapter's trajectory is the functional env's, bitwise."""
+    params = track.default_params
+    acts = np.random.default_rng(1).uniform(0.0, 0.25, (30, 4))
+    env = envs.PhalangeGymEnv("PhalangeTrack", params=params)
+    gym_obs, _ = env.reset(seed=11)
+    gym_rows = [gym_obs]
+    for a in acts:
+        o, r, term, trunc, _ = env.step(a)
+        gym_rows.append(np.append(o, [r, term, trunc]))
+
+    key, k = jax.random.split(envs.reset_key(np.random.default_rng(11)))
+    obs, state = jax.jit(track.reset)(k, params)
+    rows = [np.asarray(obs)]
+    step = jax.jit(track.step_env)
+    for a in acts:
+        key, k = jax.random.split(key)
+        obs, state, r, term, trunc, _ = step(k, state, jnp.asarray(a), params)
+        rows.append(np.append(np.asarray(obs), [float(r), bool(term), bool(trunc)]))
+    assert all(np.array_equal(x, y) for x, y in zip(gym_rows, rows, strict=True))
+
+
+def test_vector_env_matches_functional_and_autoresets(track):
+    n = 3
+    venv = gym.make_vec(envs.IDS["PhalangeTrack"], num_envs=n, vectorization_mode="vector_entry_point")
+    params = track.default_params
+    obs, _ = venv.reset(seed=5)
+    assert obs.shape == (n, envs.OBS_SIZE) and venv.unwrapped.metadata["autoreset_mode"].value == "SameStep"
+    key, k = jax.random.split(envs.reset_key(np.random.default_rng(5)))
+    f_obs, state = jax.jit(jax.vmap(track.reset, (0, None)))(jax.random.split(k, n), params)
+    assert np.array_equal(obs, np.asarray(f_obs))
+    # Short horizon via params: every env truncates at step 5 and resets in the same step.
+    short = eqx.tree_at(lambda p: p.horizon, params, jnp.asarray(0.05))
+    venv = envs.PhalangeVectorEnv(n, params=short)
+    venv.reset(seed=5)
+    for i in range(5):
+        obs, rew, term, trunc, info = venv.step(np.full((n, 4), 0.1))
+    assert trunc.all() and not term.any()
+    assert info["_final_obs"].all()
+    assert np.allclose(info["final_obs"][:, -1], 1.0)  # phase t / horizon of the last obs
+    assert np.allclose(obs[:, -1], 0.0)  # ... and the new episode's first
+
+
+def test_functional_env_jit_vmap_one_trace(track):
+    """Params (physics, dt, weights) are traced: a vmapped batch with per-env values
+    and new values afterwards reuse one compilation; a batch runs in one lax.scan."""
+    traces = []
+    base = track.default_params
+
+    @jax.jit
+    def run(keys, f_max, dt):
+        traces.append(1)
+
+        def one(key, f_max, dt):
+            params = eqx.tree_at(lambda p: (p.f_max, p.dt), base, (f_max, dt))
+            obs, s = track.reset(key, params)
+
+            def body(s, k):
+                obs, s, r, te, tr, _ = track.step(k, s, jnp.full(4, 0.1), params)
+                return s, r
+
+            return jax.lax.scan(body, s, jax.random.split(key, 10))[1]
+
+        return jax.vmap(one)(keys, f_max, dt)
+
+    keys = jax.random.split(jax.random.PRNGKey(0), 4)
+    r1 = run(keys, jnp.array([0.05, 0.05, 0.1, 0.1]), jnp.array([0.01, 0.005, 0.01, 0.005]))
+    r2 = run(keys, jnp.array([0.06, 0.05, 0.1, 0.2]), jnp.array([0.01, 0.01, 0.01, 0.01]))
+    assert len(traces) == 1
+    assert r1.shape == (4, 10) and np.isfinite(np.asarray(r1)).all() and np.isfinite(np.asarray(r2)).all()
+    # the per-env values matter: the same key with other f_max/dt gives other rewards
+    assert not np.allclose(np.asarray(r1[0]), np.asarray(r1[2]))
+
+
+def test_divergence_terminates_with_reason(track):
+    params = track.default_params
+    obs, s = track.reset(jax.random.PRNGKey(0), params)
+    # A non-finite action makes a non-finite plant: terminated, reason reported, and the
+    # returned observation and state stay finite (the last finite plant is kept).
+    obs2, s2, r, term, trunc, info = track.step_env(None, s, jnp.array([jnp.nan, 0.1, 0.1, 0.1]), params)
+    assert bool(term) and not bool(trunc)
+    assert envs.REASONS[int(info["termination_reason"])] == "non_finite"
+    assert np.isfinite(np.asarray(obs2)).all() and np.isfinite(float(r))
+    # Termination is charged the rest of the horizon at the error cap: never cheaper than
+    # the worst continuation.
+    assert float(r) <= -float(params.error_cap) * (float(params.horizon) - float(params.dt))
+    # A tendon whose free end has flown off (slack beyond max_slack).
+    flown = eqx.tree_at(lambda x: x.plant.q_se, s, s.plant.q_se.at[2].set(-0.02))
+    assert envs.REASONS[int(track.divergence(flown, params))] == "tendon_slack"
+    # An SE force far beyond F_max.
+    hard = eqx.tree_at(lambda x: x.plant.q_se, s, s.plant.q_se.at[0].set(1e-4))  # 16 N
+    assert envs.REASONS[int(track.divergence(hard, params))] == "tendon_force"
+    # A phalange flopped over (tendon lengths far from the start lengths).
+    flip = eqx.tree_at(lambda x: x.plant.rigid.rot, s, jnp.diag(jnp.array([1.0, -1.0, -1.0])))
+    assert envs.REASONS[int(track.divergence(flip, params))] == "tendon_length"
+    # The start state itself is sane.
+    assert int(track.divergence(s, params)) == 0
+
+
+def test_start_state_is_settled(track):
+    """Episodes start at the pre-tension equilibrium: holding F_PT, nothing moves.
+    (With the joint free about X0 and Z0 the upright equilibrium is a saddle, so round-
+    off grows slowly; from the unsettled rest state the tip would move by 1.1e-7 m.)"""
+    params = track.default_params
+    obs, s = track.reset(jax.random.PRNGKey(0), params)
+    f_pt = float(params.physics.controller.pretension)
+    assert np.allclose(np.asarray(phys.readout(s.plant, params.physics).f_se), f_pt, rtol=1e-3)
+    a = jnp.full(4, f_pt / float(params.f_max))
+    s2 = s
+    for _ in range(20):
+        _, s2, *_ = track.step_env(None, s2, a, params)
+    tip0 = np.asarray(phys.readout(s.plant, params.physics).tip)
+    tip1 = np.asarray(phys.readout(s2.plant, params.physics).tip)
+    assert np.abs(tip1 - tip0).max() < 1e-8  # [m] over 0.2 s
+
+
+def test_pd_cns_matches_simulate():
+    """With the paper's PD CNS as the policy (flexion gains, 1 ms control), the env's
+    real tip follows jaxphal.simulate's on the same time-compressed flexion."""
+    settle_s, t0, rise, dwell, fall = 10.0, 0.5, 1.0, 1.0, 1.0
+    horizon = t0 + rise + dwell + fall + 0.5
+    cfg = jp.load_config(config_path("flexion"), [
+        f"trajectory.t_start={settle_s + t0}", f"trajectory.rise={rise}", f"trajectory.dwell={dwell}",
+        f"trajectory.fall={fall}", f"sim.t_end={settle_s + horizon}", "sim.save_dt=0.01",
+        "sim.energy=false"])
+    ref = jp.simulate(cfg)
+    env = envs.PhalangeTrack()
+    params = env.params_for("flexion", cfg.params, dt=0.001, horizon=horizon)
+    f = lambda *x: jnp.asarray(x, dtype=jnp.float64)  # noqa: E731
+    params = eqx.tree_at(lambda p: (p.ranges.amplitude, p.ranges.t_start, p.ranges.rise,
+                                    p.ranges.dwell, p.ranges.fall), params,
+                         (f(math.pi / 6, math.pi / 6), f(t0, t0), f(rise, rise), f(dwell, dwell), f(fall, fall)))
+    res = policies.rollout(env, policies.pd_cns(), params, jax.random.PRNGKey(0), 1)
+    assert not bool(res["terminated"][0])
+    tip = np.asarray(res["tip"])[9::10]  # env step k ends at t = (k + 1) ms: the 10 ms grid
+    ref_tip = np.asarray(ref.real_tip)[int(settle_s / 0.01) + 1:][: len(tip)]
+    err_mm = np.abs(tip - ref_tip).max() * 1e3
+    assert err_mm < PARITY_TIP_TOL_MM, f"env vs simulate: {err_mm:.3g} mm"
+    # ... and both follow the desired path (the motion is 20 mm at the tip).
+    want = np.asarray(res["desired"])[9::10]
+    assert np.abs(tip - want).max() * 1e3 < 0.01
+
+
+def test_integrator_matches_adaptive_solve(track):
+    """The env's fixed-step ROS2 (10 ms, 2 substeps) against diffrax Kvaerno5 at tight
+    tolerances on the same plant with the same activations held per interval, and its
+    second order: 4 substeps cut the error by more than 3x. (Open loop the free joint
+    amplifies every difference, so the run is 0.5 s; the tip moves ~24 mm.)"""
+    params = track.default_params
+    ph = params.physics
+    n = 50
+    t = np.arange(n) * 0.01
+    acts = 0.1 + 0.02 * np.stack([np.sin(2 * np.pi * t / p + q) for p, q in
+                                  ((1.3, 0.0), (1.7, 1.0), (0.9, 2.0), (1.1, 3.0))], axis=1)
+    f_cf = jnp.asarray(acts) * params.f_max
+
+    def env_run(y, n_sub):
+        def body(y, f):
+            y = phys.advance_plant(y, f, ph, 0.01, n_sub)
+            return y, phys.readout(y, ph).tip
+        return jax.lax.scan(body, y, f_cf)[1]
+
+    solver = dfx.Kvaerno5(root_finder=jp._solve.optx.Newton(1e-10, 1e-12))
+
+    def ref_run(y):
+        def body(y, f):
+            sol = dfx.diffeqsolve(dfx.ODETerm(lambda t, x, a: phys.plant_rates(x, a, ph)), solver,
+                                  0.0, 0.01, 1e-4, y, args=f, max_steps=4096,
+                                  stepsize_controller=dfx.PIDController(rtol=1e-9, atol=1e-12))
+            y = jax.tree_util.tree_map(lambda x: x[-1], sol.ys)
+            return y, phys.readout(y, ph).tip
+        return jax.lax.scan(body, y, f_cf)[1]
+
+    tip_ref = np.asarray(jax.jit(ref_run)(params.plant0))
+    err = {k: np.abs(np.asarray(jax.jit(env_run, static_argnums=1)(params.plant0, k)) - tip_ref).max() * 1e3
+           for k in (track.n_sub, 2 * track.n_sub)}
+    moved = np.abs(tip_ref - tip_ref[0]).max() * 1e3
+    assert moved > 10.0  # a real motion (mm), not a hold
+    assert err[track.n_sub] < INTEGRATOR_TIP_TOL_MM, f"ROS2 vs Kvaerno5: {err} mm over {moved:.3g} mm"
+    assert err[2 * track.n_sub] < err[track.n_sub] / 3
+
+
+def test_baselines_rank():
+    """PD CNS (the paper's gains for this joint, at the default 10 ms) tracks; zero and
+    random policies are far worse."""
+    env = envs.PhalangeTrack()
+    params = env.default_params
+    key = jax.random.PRNGKey(3)
+    ret = {name: float(np.mean(policies.rollout(env, policies.BASELINES[name](), params, key, 4)["return"]))
+           for name in ("pd_cns", "zero", "random")}
+    assert ret["pd_cns"] > -5.0  # mean tip error well under 1 mm
+    assert ret["zero"] < 20 * ret["pd_cns"] and ret["random"] < 20 * ret["pd_cns"]

@@ -1,0 +1,111 @@
+"""PPO on the functional env: a short run learns, checkpoints reload, the CLIs refuse
+bad input in one line."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+
+import jax
+import numpy as np
+import pytest
+
+import envs
+from train import _agent, ppo
+from train.evaluate import evaluate
+
+ROOT = __import__("pathlib").Path(__file__).resolve().parent.parent
+
+
+@pytest.fixture(scope="module")
+def short_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("ppo")
+    cfg = ppo.PPOConfig(env="PhalangeTrack", total_steps=64 * 32 * 60, num_envs=64, rollout=32, seed=1)
+    result = ppo.train(cfg, out, checkpoint_every=20, progress=False, eval_episodes=0)
+    return cfg, out, result
+
+
+def test_short_training_improves_return(short_run):
+    """60 iterations (123k env steps): the episode return of the last 10 iterations is
+    far above that of the first 10 (which terminate or wander: tens to hundreds)."""
+    _, out, result = short_run
+    ret = np.array([h["episode_return"] for h in result["history"]])
+    early, late = np.nanmean(ret[:10]), np.nanmean(ret[-10:])
+    assert np.isfinite(early) and np.isfinite(late)
+    assert late > early + 0.5 * abs(early), (early, late)
+    assert (out / "learning_curve.png").stat().st_size > 10_000
+    assert (out / "metrics.csv").read_text().count("\n") == len(result["history"]) + 1
+
+
+def test_checkpoint_reloads(short_run):
+    cfg, out, result = short_run
+    model, meta = _agent.load(out / "checkpoint.eqx")
+    assert meta["iteration"] == cfg.iterations and meta["ppo"]["env"] == "PhalangeTrack"
+    same = jax.tree_util.tree_map(lambda a, b: bool(np.array_equal(a, b)),
+                                  jax.tree_util.tree_leaves(model), jax.tree_util.tree_leaves(result["model"]))
+    assert all(same)
+    env = envs.PhalangeTrack()
+    rows = evaluate(env, env.default_params, {"loaded": _agent.as_policy(model),
+                                              "trained": _agent.as_policy(result["model"])},
+                    episodes=2, baselines=())
+    assert rows["loaded"] == rows["trained"]
+
+
+def test_resume_continues(short_run, tmp_path):
+    """--resume restores weights, optimiser and iteration count and runs the rest."""
+    cfg, out, _ = short_run
+    import shutil
+
+    for name in ("checkpoint.eqx", "checkpoint.json", "optimizer.eqx"):
+        shutil.copy(out / name, tmp_path / name)
+    with pytest.raises(ValueError, match="different settings"):
+        ppo.train(ppo.PPOConfig(**{**ppo.dataclasses.asdict(cfg), "lr": 1e-3}), tmp_path, resume=True,
+                  progress=False, eval_episodes=0)
+    res = ppo.train(cfg, tmp_path, resume=True, progress=False, eval_episodes=0)
+    assert len(res["history"]) == cfg.iterations  # nothing left to run: same history back
+
+
+def test_trained_policy_beats_zero_and_random(short_run):
+    _, _, result = short_run
+    env = envs.PhalangeTrack()
+    rows = evaluate(env, env.default_params, {"ppo": _agent.as_policy(result["model"])},
+                    episodes=4, baselines=("zero", "random"))
+    assert rows["ppo"]["return_mean"] > 0.5 * rows["zero"]["return_mean"]
+    assert rows["ppo"]["return_mean"] > 0.5 * rows["random"]["return_mean"]
+
+
+def _cli(*args):
+    return subprocess.run([sys.executable, "-m", *args], cwd=ROOT, capture_output=True, text=True,
+                          timeout=300)
+
+
+@pytest.mark.parametrize("module", ["train.ppo", "train.evaluate"])
+def test_cli_help(module):
+    r = _cli(module, "--help")
+    assert r.returncode == 0 and "usage" in r.stdout
+
+
+@pytest.mark.parametrize("args, message", [
+    (("train.ppo", "--out", "x", "--steps", "-5"), "--steps: must be > 0"),
+    (("train.ppo", "--out", "x", "--env", "Nope"), "--env: invalid choice"),
+    (("train.ppo", "--env", "PhalangeTrack"), "--out"),
+    (("train.evaluate", "--checkpoint", "no/such.eqx"), "not found"),
+    (("train.evaluate", "--env", "PhalangeReach", "--episodes", "0"), "--episodes: must be > 0"),
+    (("train.evaluate",), "--env: required"),
+])
+def test_cli_bad_input_one_line(args, message):
+    r = _cli(*args)
+    assert r.returncode == 2
+    assert message in r.stderr and "Traceback" not in r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1, r.stderr
+
+
+@pytest.mark.slow
+def test_shipped_training_run_learns(tmp_path):
+    """The README's run (3M env steps, ~5 min): mean tip error under 1 mm and a return
+    within a few times the PD CNS's, far from zero and random."""
+    result = ppo.train(ppo.PPOConfig(env="PhalangeTrack"), tmp_path, progress=False, eval_episodes=8)
+    rows = result["eval"]
+    assert rows["ppo"]["tip_error_mm"] < 1.0 and rows["ppo"]["terminated"] == 0.0
+    assert rows["ppo"]["return_mean"] > 0.05 * rows["zero"]["return_mean"]
+    assert rows["ppo"]["return_mean"] > 0.05 * rows["random"]["return_mean"]
