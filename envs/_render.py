@@ -1,7 +1,6 @@
 """Pictures of an env state: phalange, tendons (shaded by force) and the desired tip.
 
-Two orthographic views of {0}: side (X0 right... seen along Z0) and front (seen along
-X0). Drawn with matplotlib on an Agg canvas for "rgb_array"; "human" shows the same
+Two orthographic views of {0}: the side (seen along Z0) and the front (seen along X0). Drawn with matplotlib on an Agg canvas for "rgb_array"; "human" shows the same
 figure in a pyplot window.
 """
 
@@ -14,7 +13,7 @@ from . import _tasks as tasks
 
 
 class Renderer:
-    def __init__(self, mode: str, size=(640, 360)):
+    def __init__(self, mode: str, size=(640, 320)):
         self.mode = mode
         self.size = size
         self._fig = None
@@ -66,6 +65,7 @@ class Renderer:
             ax.tick_params(labelsize=7)
         fig.axes[0].legend(fontsize=7, loc="lower left")
         fig.suptitle(f"{env.name}  t = {float(state.t):.2f} s", fontsize=9)
+        fig.tight_layout(rect=(0, 0, 1, 0.95))
         fig.canvas.draw()
         image = np.asarray(fig.canvas.buffer_rgba())[..., :3].copy()
         if self.mode == "human":

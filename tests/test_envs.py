@@ -166,7 +166,7 @@ def test_divergence_terminates_with_reason(track):
     obs, s = track.reset(jax.random.PRNGKey(0), params)
     # A non-finite action makes a non-finite plant: terminated, reason reported, and the
     # returned observation and state stay finite (the last finite plant is kept).
-    obs2, s2, r, term, trunc, info = track.step_env(None, s, jnp.array([jnp.nan, 0.1, 0.1, 0.1]), params)
+    obs2, s2, r, term, trunc, info = jax.jit(track.step_env)(None, s, jnp.array([jnp.nan, 0.1, 0.1, 0.1]), params)
     assert bool(term) and not bool(trunc)
     assert envs.REASONS[int(info["termination_reason"])] == "non_finite"
     assert np.isfinite(np.asarray(obs2)).all() and np.isfinite(float(r))
@@ -174,16 +174,17 @@ def test_divergence_terminates_with_reason(track):
     # the worst continuation.
     assert float(r) <= -float(params.error_cap) * (float(params.horizon) - float(params.dt))
     # A tendon whose free end has flown off (slack beyond max_slack).
+    divergence = jax.jit(track.divergence)
     flown = eqx.tree_at(lambda x: x.plant.q_se, s, s.plant.q_se.at[2].set(-0.02))
-    assert envs.REASONS[int(track.divergence(flown, params))] == "tendon_slack"
+    assert envs.REASONS[int(divergence(flown, params))] == "tendon_slack"
     # An SE force far beyond F_max.
     hard = eqx.tree_at(lambda x: x.plant.q_se, s, s.plant.q_se.at[0].set(1e-4))  # 16 N
-    assert envs.REASONS[int(track.divergence(hard, params))] == "tendon_force"
+    assert envs.REASONS[int(divergence(hard, params))] == "tendon_force"
     # A phalange flopped over (tendon lengths far from the start lengths).
     flip = eqx.tree_at(lambda x: x.plant.rigid.rot, s, jnp.diag(jnp.array([1.0, -1.0, -1.0])))
-    assert envs.REASONS[int(track.divergence(flip, params))] == "tendon_length"
+    assert envs.REASONS[int(divergence(flip, params))] == "tendon_length"
     # The start state itself is sane.
-    assert int(track.divergence(s, params)) == 0
+    assert int(divergence(s, params)) == 0
 
 
 def test_start_state_is_settled(track):
@@ -195,9 +196,12 @@ def test_start_state_is_settled(track):
     f_pt = float(params.physics.controller.pretension)
     assert np.allclose(np.asarray(phys.readout(s.plant, params.physics).f_se), f_pt, rtol=1e-3)
     a = jnp.full(4, f_pt / float(params.f_max))
-    s2 = s
-    for _ in range(20):
-        _, s2, *_ = track.step_env(None, s2, a, params)
+
+    @jax.jit
+    def hold(s):
+        return jax.lax.fori_loop(0, 20, lambda i, s: track.step_env(None, s, a, params)[1], s)
+
+    s2 = hold(s)
     tip0 = np.asarray(phys.readout(s.plant, params.physics).tip)
     tip1 = np.asarray(phys.readout(s2.plant, params.physics).tip)
     assert np.abs(tip1 - tip0).max() < 1e-8  # [m] over 0.2 s
@@ -205,9 +209,10 @@ def test_start_state_is_settled(track):
 
 def test_pd_cns_matches_simulate():
     """With the paper's PD CNS as the policy (flexion gains, 1 ms control), the env's
-    real tip follows jaxphal.simulate's on the same time-compressed flexion."""
-    settle_s, t0, rise, dwell, fall = 10.0, 0.5, 1.0, 1.0, 1.0
-    horizon = t0 + rise + dwell + fall + 0.5
+    real tip follows jaxphal.simulate's on the same time-compressed flexion (30 deg
+    out in 0.7 s and back)."""
+    settle_s, t0, rise, dwell, fall = 10.0, 0.3, 0.7, 0.3, 0.7
+    horizon = t0 + rise + dwell + fall + 0.2
     cfg = jp.load_config(config_path("flexion"), [
         f"trajectory.t_start={settle_s + t0}", f"trajectory.rise={rise}", f"trajectory.dwell={dwell}",
         f"trajectory.fall={fall}", f"sim.t_end={settle_s + horizon}", "sim.save_dt=0.01",
@@ -269,6 +274,7 @@ def test_integrator_matches_adaptive_solve(track):
     assert err[2 * track.n_sub] < err[track.n_sub] / 3
 
 
+@pytest.mark.slow
 def test_baselines_rank():
     """PD CNS (the paper's gains for this joint, at the default 10 ms) tracks; zero and
     random policies are far worse."""

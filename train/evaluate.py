@@ -61,18 +61,20 @@ def learning_curve(history, path, title="PPO", baselines: dict | None = None) ->
     ax = fig.add_subplot()
     ok = np.isfinite(ret)
     ax.plot(steps[ok] / 1e6, ret[ok], color="0.7", lw=0.8, label="per iteration")
-    if ok.sum() > 5:
+    if ok.sum() > 5:  # running median: one terminated episode outweighs hundreds of steps
         k = max(1, ok.sum() // 30)
-        smooth = np.convolve(ret[ok], np.ones(k) / k, mode="valid")
-        ax.plot(steps[ok][k - 1:] / 1e6, smooth, color="C0", lw=2, label=f"PPO (mean of {k})")
+        r = ret[ok]
+        smooth = np.array([np.median(r[i - k + 1:i + 1]) for i in range(k - 1, len(r))])
+        ax.plot(steps[ok][k - 1:] / 1e6, smooth, color="C0", lw=2, label=f"PPO (median of {k})")
     for i, (name, value) in enumerate((baselines or {}).items()):
         ax.axhline(value, ls="--", color=f"C{i + 1}", lw=1, label=name)
     ax.set_xlabel("env steps [millions]")
     ax.set_ylabel("episode return")
-    ax.set_yscale("symlog", linthresh=10)
+    ax.set_yscale("symlog", linthresh=1)
+    ax.set_ylim(top=0)
     ax.set_title(title)
     ax.grid(alpha=0.3)
-    ax.legend(fontsize=8, loc="lower right")
+    ax.legend(fontsize=7, loc="lower right", ncol=2)
     fig.tight_layout()
     import io
 

@@ -254,17 +254,17 @@ def train(cfg: PPOConfig, out: Path, *, resume=False, checkpoint_every=50, progr
             _agent.save(ckpt, model, meta(i + 1))
     bar.close()
     _write_metrics(out, history)
-    from .evaluate import learning_curve
+    from .evaluate import evaluate, learning_curve, print_table
 
-    learning_curve(history, out / "learning_curve.png", title=f"PPO on {cfg.env}")
     result = {"history": history, "model": model}
+    baselines = {}
     if eval_episodes > 0:
-        from .evaluate import evaluate, print_table
-
         rows = evaluate(env, params, {"ppo": _agent.as_policy(model)}, episodes=eval_episodes)
         print_table(rows, f"{cfg.env}: {eval_episodes} episodes, seed 0")
         write_json(out / "eval.json", rows)
         result["eval"] = rows
+        baselines = {k: v["return_mean"] for k, v in rows.items() if k != "ppo"}
+    learning_curve(history, out / "learning_curve.png", title=f"PPO on {cfg.env}", baselines=baselines)
     return result
 
 
