@@ -219,6 +219,34 @@ def cmd_sensitivity(args) -> int:
     return 0
 
 
+def cmd_sweep(args) -> int:
+    import jax
+
+    from ._figures import sweep_figures
+    from ._io import write_json
+    from ._sweep import parse_grid, sweep
+
+    config = load_config(args.config, args.set)
+    grid = dict(parse_grid(g) for g in args.grid)
+    if len(grid) != len(args.grid):
+        raise CLIError("--grid: a parameter is given twice")
+    out = Path(args.out)
+    result = sweep(config, grid, zipped=args.zip, chunk=args.chunk, out=out,
+                   resume=args.resume, progress=not args.quiet)
+    info = dict(result.summary, config=args.config, grid={k: v.tolist() for k, v in grid.items()},
+                zip=args.zip, versions=versions())
+    if jax.process_index() == 0:
+        if not args.no_figures:
+            info["figures"] = sweep_figures(result.table, list(grid), out, factorial=not args.zip)
+        write_json(out / "summary.json", info)
+    if not args.quiet:
+        rate = info["sims_per_s"]
+        print(f"{info['members']} members, {info['failures']} failed, "
+              f"{info['wall_s']:.1f} s" + (f" ({rate:.1f} sims/s)" if rate else "")
+              + f" on {len(info['devices'])} device(s) -> {out}/")
+    return 0
+
+
 def cmd_bench(args) -> int:
     from ._bench import main as bench
 
@@ -295,6 +323,28 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_sensitivity)
 
     p = sub.add_parser(
+        "sweep", help="vmapped parameter sweep over all devices; results.csv, figures",
+        description="Simulate every member of a parameter grid, vmapped in chunks that are "
+        "sharded over all JAX devices. DIR gets results.csv (swept values, metrics, status "
+        "per member; rebuilt as each chunk finishes), chunks/, summary.json and a heat map "
+        "(two swept parameters) or line plots (one). Interrupted? Rerun with --resume.",
+    )
+    _add_config_args(p)
+    p.add_argument("--grid", action="append", required=True, metavar="PATH=SPEC",
+                   help="swept parameter: PATH=start:stop:count (inclusive, even), "
+                   "PATH=start:stop:count:log, or PATH=a,b,c; PATH may index, e.g. "
+                   "joint.kr[0]; repeatable (full factorial unless --zip)")
+    p.add_argument("--zip", action="store_true", help="pair the grids element-wise")
+    p.add_argument("--chunk", type=int, metavar="N",
+                   help="members per device per compiled call (default: all at once); "
+                   "bounds memory and sets the resume granularity")
+    p.add_argument("--resume", action="store_true", help="continue an interrupted sweep in DIR")
+    p.add_argument("--out", required=True, metavar="DIR", help="output directory")
+    p.add_argument("--no-figures", action="store_true")
+    p.add_argument("-q", "--quiet", action="store_true")
+    p.set_defaults(func=cmd_sweep)
+
+    p = sub.add_parser(
         "bench", help="time jaxphal against the SciPy reference, side by side",
         description="Warm run time, compile time and step counts of the 60 s flexion case, "
         "next to the test suite's NumPy/SciPy reference on the same machine, as ratios.",
@@ -309,6 +359,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    from equinox import EquinoxRuntimeError
+
     from ._solve import SimulationError
 
     args = build_parser().parse_args(argv)
@@ -319,6 +371,9 @@ def main(argv: list[str] | None = None) -> int:
         return getattr(e, "code", EXIT_USAGE)
     except SimulationError as e:
         print(f"jaxphal: error: {e}", file=sys.stderr)
+        return EXIT_FAILED
+    except EquinoxRuntimeError as e:  # a runtime check inside a solve or its derivative
+        print(f"jaxphal: error: solve failed: {str(e).strip().splitlines()[0]}", file=sys.stderr)
         return EXIT_FAILED
     except OSError as e:
         print(f"jaxphal: error: {e.filename or ''}: {e.strerror or e}", file=sys.stderr)

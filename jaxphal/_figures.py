@@ -218,6 +218,78 @@ def sensitivity_bars(rows, metrics, path: Path, values, top: int = 12) -> None:
     _save(fig, path)
 
 
+SWEEP_METRICS = ("tracking_rms_mm", "tip_max_mm", "effort", "steps")
+
+
+def sweep_figures(table, paths, out: Path, factorial: bool) -> list[str]:
+    """Line plots of the metrics against one swept parameter, or heat maps over a
+    two-parameter factorial grid (failed members blank, marked x). Returns file names."""
+    ok = table["status"] == "ok"
+    if len(paths) == 1 or (len(paths) == 2 and not factorial):
+        x = table[paths[0]]
+        order = np.argsort(x)
+        fig, axes = plt.subplots(len(SWEEP_METRICS), 1, figsize=(6, 2.2 * len(SWEEP_METRICS)),
+                                 sharex=True)
+        for ax, name in zip(axes, SWEEP_METRICS):
+            y = np.where(ok, table[name], np.nan)[order]
+            ax.plot(x[order], y, "o-", ms=3)
+            ax.plot(x[order][~ok[order]], np.zeros((~ok).sum()), "rx", label="failed")
+            ax.set(ylabel=name)
+            ax.grid(alpha=0.3)
+        axes[-1].set(xlabel=paths[0])
+        if _log_spaced(x):
+            axes[-1].set_xscale("log")
+        _save(fig, out / "sweep_lines.png")
+        return ["sweep_lines.png"]
+    if len(paths) != 2:
+        return []  # three or more axes: the CSV holds everything, no figure fits
+    xs, ys = np.unique(table[paths[0]]), np.unique(table[paths[1]])
+    ix = np.searchsorted(xs, table[paths[0]])
+    iy = np.searchsorted(ys, table[paths[1]])
+    fig, axes = plt.subplots(2, 2, figsize=(10, 8))
+    for ax, name in zip(axes.ravel(), SWEEP_METRICS):
+        grid = np.full((ys.size, xs.size), np.nan)
+        grid[iy[ok], ix[ok]] = table[name][ok]
+        mesh = ax.pcolormesh(_edges(xs), _edges(ys), grid, shading="flat", cmap="viridis",
+                             norm=_norm(grid))
+        ax.plot(table[paths[0]][~ok], table[paths[1]][~ok], "rx", ms=6)
+        fig.colorbar(mesh, ax=ax, label=name)
+        ax.set(xlabel=paths[0], ylabel=paths[1], title=name)
+        for axis, v in (("x", xs), ("y", ys)):
+            if _log_spaced(v):
+                getattr(ax, f"set_{axis}scale")("log")
+    fig.tight_layout()
+    _save(fig, out / "sweep_heatmap.png")
+    return ["sweep_heatmap.png"]
+
+
+def _log_spaced(v) -> bool:
+    v = np.unique(v)
+    if v.size < 3 or (v <= 0).any():
+        return False
+    return np.allclose(np.diff(np.log(v)), np.log(v[1] / v[0]), rtol=1e-6)
+
+
+def _edges(v):
+    """Cell edges around sorted centres v (geometric midpoints when log-spaced)."""
+    if v.size == 1:
+        return np.array([v[0] * 0.9, v[0] * 1.1]) if v[0] else np.array([-0.5, 0.5])
+    f = np.log if _log_spaced(v) else (lambda a: a)
+    g = np.exp if _log_spaced(v) else (lambda a: a)
+    c = f(v)
+    mid = (c[1:] + c[:-1]) / 2
+    return g(np.concatenate([[2 * c[0] - mid[0]], mid, [2 * c[-1] - mid[-1]]]))
+
+
+def _norm(grid):
+    from matplotlib.colors import LogNorm
+
+    finite = grid[np.isfinite(grid)]
+    if finite.size and (finite > 0).all() and finite.max() > 20 * finite.min():
+        return LogNorm(finite.min(), finite.max())
+    return None
+
+
 def write_all(
     traj, out: str | os.PathLike, kind: str, gif: bool = True, progress: bool = False
 ) -> list[str]:

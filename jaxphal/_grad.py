@@ -195,10 +195,10 @@ def value_and_grad(config: Config, wrt: Sequence[str], objective: Objective, mod
 
     thetas = [get_param(config.params, path) for path in space.paths]
     if mode == "forward":
-        grads, terms = jax.jit(jax.jacfwd(of_theta, has_aux=True))(thetas)
+        grads, terms = eqx.filter_jit(jax.jacfwd(of_theta, has_aux=True))(thetas)
         value = objective.combine(terms, scales)
     else:
-        (value, terms), grads = jax.jit(jax.value_and_grad(of_theta, has_aux=True))(thetas)
+        (value, terms), grads = eqx.filter_jit(jax.value_and_grad(of_theta, has_aux=True))(thetas)
     return value, dict(zip(space.paths, grads)), mode, terms
 
 
@@ -262,7 +262,7 @@ def tune(
             (value, terms), grad = vg(z)
             return value, terms, grad
 
-    step_fn = jax.jit(step_fn)
+    step_fn = eqx.filter_jit(step_fn)
     opt = optax.chain(optax.clip_by_global_norm(clip), optax.adam(lr))
     z = space.to_z(work.params)
     state = opt.init(z)
@@ -270,13 +270,26 @@ def tune(
     terms_names = [n for n, _ in objective.weights]
     header = ["step", "loss", *terms_names, *names, "grad_norm"]
     rows, best, stopped = [], None, None
+
+    def values_of(z):
+        return np.concatenate([np.ravel(np.asarray(v)) for v in space.values(z)])
+
     out = _ensure_dir(out)
     bar = tqdm(range(steps), desc="tune", disable=not progress)
     for step in bar:
-        value, terms, grad = step_fn(z)
-        value, grad = float(value), np.asarray(grad)
-        values = np.concatenate([np.ravel(np.asarray(v)) for v in space.values(z)])
-        rows.append([step, value, *(float(terms[n]) for n in terms_names), *values,
+        try:
+            value, terms, grad = step_fn(z)
+            value, grad = float(value), np.asarray(grad)
+        except eqx.EquinoxRuntimeError as e:  # a check inside the solve or its AD fired
+            value, terms, grad = math.nan, {n: math.nan for n in terms_names}, None
+            failure = str(e).strip().splitlines()[0]
+        if grad is None:
+            rows.append([step, value, *(math.nan for _ in terms_names), *values_of(z),
+                         math.nan])
+            write_atomic(out / "history.csv", _csv(header, rows))
+            stopped = f"step {step}: the solve failed inside the gradient ({failure})"
+            break
+        rows.append([step, value, *(float(terms[n]) for n in terms_names), *values_of(z),
                      float(np.linalg.norm(grad))])
         if not (math.isfinite(value) and np.isfinite(grad).all()):
             write_atomic(out / "history.csv", _csv(header, rows))
@@ -304,7 +317,7 @@ def tune(
         "improvement": (1 - best[0] / initial) if best and initial else None,
         "initial_terms": {n: rows[0][2 + i] for i, n in enumerate(terms_names)},
         "initial": dict(zip(names, rows[0][2 + len(terms_names):-1])),
-        "best": dict(zip(names, np.concatenate([np.ravel(np.asarray(v)) for v in space.values(best[1])]).tolist())) if best else None,
+        "best": dict(zip(names, values_of(best[1]).tolist())) if best else None,
         "stopped": stopped,
     }
     write_json(out / "summary.json", summary)

@@ -1,0 +1,319 @@
+"""Parameter sweeps: vmapped, chunked, resumable, sharded over every JAX device.
+
+Members are evaluated in chunks. Each chunk is one jit-compiled, vmapped call whose batch
+axis is sharded over all devices with `jax.sharding` (one CPU device by default, N under
+`XLA_FLAGS=--xla_force_host_platform_device_count=N`, every GPU, every host after
+`jax.distributed.initialize()`); XLA's SPMD partitioner gives each device its slice.
+Every device always gets the same number of members per call, so a member's numbers do
+not depend on how many devices share the work.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import hashlib
+import json
+import math
+import re
+import resource
+import time
+from collections.abc import Mapping
+from pathlib import Path
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+from . import _metrics
+from ._config import ConfigError, get_param, to_dict
+from ._params import Config, Params
+from ._solve import solve, status_name
+
+_INDEX = re.compile(r"^(?P<path>[a-z_]+\.[a-z_]+)(?:\[(?P<idx>\d+(?:,\d+)*)\])?$")
+
+
+# ------------------------------------------------------------------ grid specs
+def parse_grid(text: str) -> tuple[str, np.ndarray]:
+    """'path=start:stop:count[:log]' (inclusive, evenly or log spaced) or 'path=a,b,c'."""
+    path, sep, spec = text.partition("=")
+    path, spec = path.strip(), spec.strip()
+    if not sep or not spec:
+        raise ConfigError(f"--grid {text!r}: expected path=start:stop:count[:log] or path=a,b,c")
+    bad = ConfigError(f"--grid {path}: {spec!r} is not start:stop:count[:log] or a list of numbers")
+    parts = spec.split(":")
+    log = len(parts) == 4 and parts[-1] == "log"
+    try:
+        if len(parts) == 1:
+            values = np.array([float(v) for v in spec.split(",")])
+        elif len(parts) == 3 + log:
+            start, stop, count = float(parts[0]), float(parts[1]), int(parts[2])
+        else:
+            raise bad
+    except ValueError:
+        raise bad from None
+    if len(parts) > 1:
+        if count < 1:
+            raise ConfigError(f"--grid {path}: empty range (count {count})")
+        if log and (start <= 0 or stop <= 0):
+            raise ConfigError(f"--grid {path}: log spacing needs start, stop > 0")
+        values = np.geomspace(start, stop, count) if log else np.linspace(start, stop, count)
+    if values.size == 0:
+        raise ConfigError(f"--grid {path}: empty range")
+    if not np.isfinite(values).all():
+        raise ConfigError(f"--grid {path}: values must be finite")
+    return path, values
+
+
+def _setter(params: Params, name: str):
+    """(get, set) for a scalar entry of the traced leaf named `name` ('joint.kr[2]')."""
+    m = _INDEX.match(name)
+    if not m:
+        raise ConfigError(f"--grid {name}: expected section.key or section.key[i]")
+    leaf = get_param(params, m["path"])  # raises a ConfigError for unknown paths
+    idx = tuple(int(i) for i in m["idx"].split(",")) if m["idx"] else ()
+    if len(idx) != leaf.ndim or any(i >= n for i, n in zip(idx, leaf.shape)):
+        raise ConfigError(
+            f"--grid {name}: {m['path']} has shape {tuple(leaf.shape)}; "
+            + ("index one number, e.g. " + m["path"] + "[0]" if leaf.ndim else "no index")
+        )
+    return m["path"], idx
+
+
+def members(grid: Mapping[str, np.ndarray], zipped: bool = False) -> dict[str, np.ndarray]:
+    """Member values per path: full factorial (last path fastest) or zipped."""
+    paths = list(grid)
+    arrays = [np.asarray(grid[p], dtype=float).ravel() for p in paths]
+    if not paths:
+        raise ConfigError("--grid: give at least one")
+    if zipped:
+        if len({a.size for a in arrays}) != 1:
+            raise ConfigError("--zip: every --grid needs the same number of values")
+        return dict(zip(paths, arrays))
+    mesh = np.meshgrid(*arrays, indexing="ij")
+    return {p: m.ravel() for p, m in zip(paths, mesh)}
+
+
+# ------------------------------------------------------------------ the batched kernel
+def _apply(params: Params, leaves, values) -> Params:
+    for (path, idx), v in zip(leaves, values):
+        old = get_param(params, path)
+        new = old.at[idx].set(v) if idx else jnp.asarray(v, old.dtype)
+        params = eqx.tree_at(lambda p, path=path: get_param(p, path), params, new)
+    return params
+
+
+def member_metrics(traj) -> dict:
+    """Scalar metrics of one member (see README: sweep columns)."""
+    out = {
+        "tracking_mse_mm2": _metrics.tracking_mse_mm2(traj),
+        "tracking_rms_mm": _metrics.tracking_rms_mm(traj),
+        "tip_max_mm": _metrics.tip_max_mm(traj),
+        "effort": _metrics.effort(traj),
+        "steps": traj.stats.num_steps,
+        "result": traj.stats.result._value,
+    }
+    peak, low = _metrics.peak_force(traj), _metrics.min_force(traj)
+    for i in range(traj.f_se.shape[1]):
+        out[f"f_se_peak_{i + 1}"] = peak[i]
+        out[f"f_se_min_{i + 1}"] = low[i]
+    return out
+
+
+@functools.cache
+def _kernel(options, leaves, keep: bool, devices: tuple):
+    """jit(vmap(member)) with the member axis sharded over `devices`; cached, so a new
+    grid or new parameter values never recompile (only a new chunk shape does)."""
+
+    def one(params, values):
+        traj = solve(_apply(params, leaves, values), options, throw=False)
+        return member_metrics(traj), (traj if keep else None)
+
+    mesh = Mesh(np.array(devices), ("batch",))
+    batch = NamedSharding(mesh, PartitionSpec("batch"))
+    replicated = NamedSharding(mesh, PartitionSpec())
+    kernel = jax.jit(jax.vmap(one, in_axes=(None, 0)), in_shardings=(replicated, batch),
+                     out_shardings=batch)
+    return kernel, batch
+
+
+_COMPILED: dict = {}
+
+
+def _compiled(config: Config, leaves, keep: bool, devices: tuple, size: int):
+    """(executable, batch sharding, compile seconds): compiled ahead of time once per
+    options, swept leaves, chunk size and parameter shapes, so values never recompile."""
+    spec = jax.tree_util.tree_map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype), config.params)
+    key = (config.options, leaves, keep, devices, size, jax.tree_util.tree_structure(spec),
+           tuple(jax.tree_util.tree_leaves(spec)))
+    if key not in _COMPILED:
+        kernel, batch = _kernel(config.options, leaves, keep, devices)
+        t0 = time.perf_counter()
+        exe = kernel.lower(spec, jax.ShapeDtypeStruct((size, len(leaves)), jnp.float64)).compile()
+        _COMPILED[key] = (exe, batch, time.perf_counter() - t0)
+        return _COMPILED[key]
+    exe, batch, _ = _COMPILED[key]
+    return exe, batch, 0.0
+
+
+def _gather(tree):
+    """Device arrays -> NumPy on this process (all-gathered across hosts if several)."""
+    if jax.process_count() > 1:
+        from jax.experimental import multihost_utils
+
+        return multihost_utils.process_allgather(tree, tiled=True)
+    return jax.tree_util.tree_map(np.asarray, tree)
+
+
+# ------------------------------------------------------------------ sweep
+@dataclasses.dataclass
+class SweepResult:
+    """`table`: column -> 1-D NumPy array (one row per member, grid order);
+    `trajectories`: batched `Trajectory` (leading axis = member) if kept; `summary`."""
+
+    table: dict[str, np.ndarray]
+    trajectories: object | None
+    summary: dict
+
+
+def _fingerprint(config: Config, grid: dict[str, np.ndarray], zipped: bool, chunk: int) -> str:
+    blob = json.dumps(
+        {"config": to_dict(config), "grid": {k: v.tolist() for k, v in grid.items()},
+         "zip": zipped, "chunk": chunk},
+        sort_keys=True,
+    )
+    return hashlib.sha256(blob.encode()).hexdigest()[:16]
+
+
+def sweep(
+    config: Config,
+    grid: Mapping[str, np.ndarray],
+    *,
+    zipped: bool = False,
+    chunk: int | None = None,
+    keep_trajectories: bool = False,
+    out: str | Path | None = None,
+    resume: bool = False,
+    progress: bool = False,
+    devices=None,
+) -> SweepResult:
+    """Run `config` for every member of `grid` ({dotted path: 1-D values}).
+
+    Members are vmapped in chunks of `chunk` per device (default: all members in one
+    chunk, rounded up to a multiple of the device count). A member whose solve fails is
+    marked in the `status` column; the others complete. With `out`, every finished
+    chunk is written to `out/chunks/` at once and `out/results.csv` is rebuilt, so
+    `resume=True` picks up where an interrupted sweep stopped.
+    """
+    from tqdm import tqdm
+
+    from ._io import write_atomic, write_json
+
+    grid = {p: np.asarray(v, dtype=float).ravel() for p, v in grid.items()}
+    leaves = [_setter(config.params, p) for p in grid]
+    values = members(grid, zipped)
+    n = len(next(iter(values.values())))
+    devices = list(jax.devices()) if devices is None else list(devices)
+    n_dev = len(devices)
+    per_device = chunk or math.ceil(n / n_dev)
+    if per_device < 1:
+        raise ConfigError(f"--chunk: must be >= 1, got {per_device}")
+    size = per_device * n_dev  # members per call
+    if keep_trajectories and resume:
+        raise ConfigError("--resume: trajectories are not kept on disk; resume without them")
+    # The metrics need no energy ledger; dropping it shrinks every solve by 14 states.
+    config = dataclasses.replace(
+        config, options=dataclasses.replace(config.options,
+                                            energy=keep_trajectories and config.options.energy))
+    writer = out is not None and jax.process_index() == 0
+    matrix = np.stack([values[p] for p in grid], axis=1)  # (n, n_paths)
+    n_chunks = math.ceil(n / size)
+    chunk_dir = None
+    if out is not None:
+        out = Path(out)
+        chunk_dir = out / "chunks"
+        manifest = out / "sweep.json"
+        fp = _fingerprint(config, grid, zipped, per_device)
+        if resume and manifest.exists():
+            old = json.loads(manifest.read_text())
+            if old.get("fingerprint") != fp:
+                raise ConfigError(f"--resume: {out} holds a different sweep (config, grid or --chunk changed)")
+        elif not resume and chunk_dir.exists() and any(chunk_dir.iterdir()):
+            raise ConfigError(f"--out {out}: holds an earlier sweep; pass --resume or use a new directory")
+        if writer:
+            chunk_dir.mkdir(parents=True, exist_ok=True)
+            write_json(manifest, {"fingerprint": fp, "members": n, "zip": zipped,
+                                  "chunk_per_device": per_device,
+                                  "grid": {k: v.tolist() for k, v in grid.items()}})
+    exe, batch, compile_s = _compiled(config, tuple(leaves), keep_trajectories, tuple(devices), size)
+    rows: list[dict] = [None] * n_chunks
+    trajs = [None] * n_chunks
+    t0 = time.perf_counter()
+    computed = 0
+    bar = tqdm(range(n_chunks), desc="sweep", unit="chunk", disable=not progress)
+    for k in bar:
+        lo, hi = k * size, min((k + 1) * size, n)
+        path = chunk_dir / f"chunk_{k:05d}.npz" if chunk_dir else None
+        if resume and path is not None and path.exists():
+            with np.load(path) as f:
+                rows[k] = {name: f[name] for name in f.files}
+            continue
+        block = matrix[lo:hi]
+        if hi - lo < size:  # pad the last chunk with copies of its last member
+            block = np.concatenate([block, np.repeat(block[-1:], size - (hi - lo), axis=0)])
+        block = jax.make_array_from_callback(block.shape, batch, lambda i, b=block: b[i])
+        metrics, traj = _gather(exe(config.params, block))
+        metrics = {name: v[: hi - lo] for name, v in metrics.items()}
+        rows[k] = metrics
+        computed += hi - lo
+        if keep_trajectories:
+            trajs[k] = jax.tree_util.tree_map(lambda x: x[: hi - lo], traj)
+        if writer:
+            import io
+
+            buf = io.BytesIO()
+            np.savez(buf, **metrics)
+            write_atomic(path, buf.getvalue())
+            write_atomic(out / "results.csv", _results_csv(grid, values, rows, n))
+    wall = time.perf_counter() - t0
+    table = _table(grid, values, rows, n)
+    summary = {
+        "members": n,
+        "failures": int(np.sum(table["status"] != "ok")),
+        "wall_s": wall,
+        "compile_s": compile_s,
+        "computed_members": computed,
+        "sims_per_s": computed / wall if computed and wall > 0 else None,
+        "devices": [str(d) for d in devices],
+        "chunk_per_device": per_device,
+        "peak_memory_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+    }
+    trajectories = None
+    if keep_trajectories:
+        kept = [t for t in trajs if t is not None]
+        trajectories = jax.tree_util.tree_map(lambda *xs: np.concatenate(xs), *kept) if kept else None
+    return SweepResult(table, trajectories, summary)
+
+
+def _table(grid, values, rows, n) -> dict[str, np.ndarray]:
+    done = [r for r in rows if r is not None]
+    m = {name: np.concatenate([r[name] for r in done]) for name in done[0]} if done else {}
+    count = len(next(iter(m.values()))) if m else 0
+    table = {p: values[p][:count] for p in grid}
+    for name, col in m.items():
+        if name != "result":
+            table[name] = col
+    codes = m.get("result", np.zeros(0, int))
+    table["status"] = np.array([status_name(c) for c in codes], dtype=object)
+    return table
+
+
+def _results_csv(grid, values, rows, n) -> str:
+    table = _table(grid, values, rows, n)
+    names = list(table)
+    lines = [",".join(names)]
+    for i in range(len(table["status"])):
+        lines.append(",".join(str(table[c][i]) if c == "status" else repr(float(table[c][i])) for c in names))
+    return "\n".join(lines) + "\n"

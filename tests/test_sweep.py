@@ -1,0 +1,183 @@
+"""Parameter sweeps: rows equal single solves, device count does not change a number,
+failures stay isolated, interrupted sweeps resume, bad grid specs get one-line errors."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import jaxphal
+from jaxphal import _metrics, _sweep
+from jaxphal._config import ConfigError, set_param
+from jaxphal._sweep import parse_grid, sweep
+
+ROOT = Path(__file__).resolve().parent.parent
+# The 4 s flexion of the trajectory-optimisation example at tight tolerances, and a step
+# budget that the swept members need ~25% of, while K_P = 3e4 N/m (the MTCs chatter on
+# the tension-only kink) cannot finish in it.
+FAST = ["sim.energy=false", "solver.rtol=1e-9", "solver.atol=1e-12", "solver.max_steps=4000"]
+# A vmapped member and its own solve round differently in batched LAPACK calls and fused
+# kernels, so their adaptive step sequences differ slightly (e.g. 824 vs 842 steps): the
+# rows agree to the accuracy of two rtol-1e-9 solutions (measured: <= 3e-7 relative).
+ROW_RTOL = 1e-6
+
+
+@pytest.fixture(scope="module")
+def config():
+    return jaxphal.load_config(ROOT / "configs" / "flexion_fast.toml", FAST)
+
+
+GRID = {"controller.kp": np.array([300.0, 3000.0]), "mtu.kse": np.array([1.6e5, 4e5])}
+
+
+@pytest.fixture(scope="module")
+def table(config):
+    return sweep(config, GRID, chunk=2).table
+
+
+def test_rows_equal_single_solves(config, table):
+    assert list(table["status"]) == ["ok"] * 4
+    for i in range(4):
+        p = config.params
+        for path in GRID:
+            p = set_param(p, path, table[path][i])
+        traj = jaxphal.solve(p, config.options)
+        for name, fn in (("tracking_mse_mm2", _metrics.tracking_mse_mm2),
+                         ("tip_max_mm", _metrics.tip_max_mm), ("effort", _metrics.effort)):
+            np.testing.assert_allclose(table[name][i], float(fn(traj)), rtol=ROW_RTOL)
+        np.testing.assert_allclose([table[f"f_se_peak_{k}"][i] for k in range(1, 5)],
+                                   np.asarray(_metrics.peak_force(traj)), rtol=ROW_RTOL)
+
+
+def test_factorial_and_zip_order():
+    m = _sweep.members({"a": np.array([1.0, 2.0]), "b": np.array([10.0, 20.0, 30.0])})
+    np.testing.assert_array_equal(m["a"], [1, 1, 1, 2, 2, 2])
+    np.testing.assert_array_equal(m["b"], [10, 20, 30, 10, 20, 30])
+    z = _sweep.members({"a": np.array([1.0, 2.0]), "b": np.array([10.0, 20.0])}, zipped=True)
+    np.testing.assert_array_equal(z["b"], [10, 20])
+
+
+def test_failing_member_is_isolated(config):
+    grid = {"controller.kp": np.array([300.0, 3e4]), "mtu.kse": np.array([1.6e5])}
+    t = sweep(config, grid, chunk=2).table
+    assert t["status"][0] == "ok"
+    assert t["status"][1] == "max_steps_reached"
+    assert t["steps"][1] == 4000
+    assert np.isfinite(t["tracking_mse_mm2"][0])
+
+
+def test_resume_after_interruption(config, table, tmp_path, monkeypatch):
+    calls = {"n": 0}
+    gather = _sweep._gather
+
+    def interrupted(tree):
+        calls["n"] += 1
+        if calls["n"] == 2:
+            raise KeyboardInterrupt
+        return gather(tree)
+
+    monkeypatch.setattr(_sweep, "_gather", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        sweep(config, GRID, chunk=2, out=tmp_path)
+    assert sorted(p.name for p in (tmp_path / "chunks").iterdir()) == ["chunk_00000.npz"]
+    monkeypatch.setattr(_sweep, "_gather", gather)
+    resumed = sweep(config, GRID, chunk=2, out=tmp_path, resume=True)
+    assert resumed.summary["computed_members"] == 2  # the first chunk was not redone
+    for name, col in table.items():
+        np.testing.assert_array_equal(resumed.table[name], col)
+    csv = (tmp_path / "results.csv").read_text().splitlines()
+    assert csv[0].startswith("controller.kp,mtu.kse,") and csv[0].endswith(",status")
+    assert len(csv) == 5
+    with pytest.raises(ConfigError, match="different sweep"):
+        sweep(config, {"controller.kp": np.array([1.0])}, chunk=2, out=tmp_path, resume=True)
+    with pytest.raises(ConfigError, match="--resume"):
+        sweep(config, GRID, chunk=2, out=tmp_path)
+
+
+_FOUR_DEVICES = """
+import json, sys, numpy as np, jax, jaxphal
+from jaxphal._sweep import sweep
+assert len(jax.devices()) == 4, jax.devices()
+cfg = jaxphal.load_config(sys.argv[1], sys.argv[2:])
+grid = {"controller.kp": np.array([300.0, 3000.0]), "mtu.kse": np.array([1.6e5, 4e5])}
+t = sweep(cfg, grid, chunk=1).table
+print(json.dumps({k: [str(x) for x in v] if k == "status" else v.tolist() for k, v in t.items()}))
+"""
+
+
+def test_four_devices_equal_one(config):
+    """Sharded over 4 (virtual CPU) devices, one member each, vs one device, one member
+    per call: the same numbers, bit for bit."""
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4",
+               JAX_PLATFORMS="cpu")
+    run = subprocess.run([sys.executable, "-c", _FOUR_DEVICES,
+                          str(ROOT / "configs" / "flexion_fast.toml"), *FAST],
+                         env=env, capture_output=True, text=True, timeout=600)
+    assert run.returncode == 0, run.stderr[-2000:]
+    four = json.loads(run.stdout.splitlines()[-1])
+    one = sweep(config, GRID, chunk=1).table
+    for name, col in one.items():
+        expected = [str(x) for x in col] if name == "status" else col.tolist()
+        assert four[name] == expected, name
+
+
+@pytest.mark.parametrize(
+    "spec, message",
+    [
+        ("controller.kp", "expected path=start:stop:count"),
+        ("controller.kp=1:2:0", "empty range"),
+        ("controller.kp=1:2:x", "not start:stop:count"),
+        ("controller.kp=a,b", "not start:stop:count"),
+        ("controller.kp=0:10:5:log", "log spacing"),
+        ("controller.kp=1:nan:3", "finite"),
+    ],
+)
+def test_bad_grid_specs(spec, message):
+    with pytest.raises(ConfigError, match=message):
+        parse_grid(spec)
+
+
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (["--grid", "controller.nope=1,2"], "controller.nope"),
+        (["--grid", "trajectory.kind=1,2"], "trajectory.kind"),
+        (["--grid", "joint.kr=1,2"], "joint.kr has shape"),
+        (["--grid", "joint.kr[5]=1,2"], "joint.kr has shape"),
+        (["--grid", "controller.kp=1:2:0"], "empty range"),
+        (["--grid", "controller.kp=1,2", "--grid", "controller.kp=3"], "twice"),
+        (["--grid", "controller.kp=1,2", "--grid", "controller.rd=3", "--zip"], "same number"),
+    ],
+)
+def test_sweep_cli_errors_are_one_line(args, message, tmp_path):
+    run = subprocess.run(
+        [sys.executable, "-m", "jaxphal", "sweep", str(ROOT / "configs" / "flexion_fast.toml"),
+         "--out", str(tmp_path / "o"), *args], capture_output=True, text=True, timeout=120)
+    assert run.returncode == 2
+    lines = run.stderr.strip().splitlines()
+    assert len(lines) == 1 and message in lines[0], run.stderr
+    assert not (tmp_path / "o").exists()
+
+
+def test_sweep_cli_writes_results_summary_and_heatmap(tmp_path):
+    out = tmp_path / "s"
+    run = subprocess.run(
+        [sys.executable, "-m", "jaxphal", "sweep", str(ROOT / "configs" / "flexion_fast.toml"),
+         *sum((["--set", s] for s in FAST), []), "--grid", "controller.kp=300:3000:2:log",
+         "--grid", "mtu.kse=1.6e5,4e5", "--chunk", "2", "--out", str(out), "-q"],
+        capture_output=True, text=True, timeout=600)
+    assert run.returncode == 0, run.stderr[-2000:]
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["members"] == 4 and summary["failures"] == 0
+    assert summary["sims_per_s"] > 0 and summary["peak_memory_mb"] > 0
+    assert summary["figures"] == ["sweep_heatmap.png"] and (out / "sweep_heatmap.png").exists()
+    header = (out / "results.csv").read_text().splitlines()[0].split(",")
+    assert header[:2] == ["controller.kp", "mtu.kse"] and header[-1] == "status"
+    assert {"tracking_mse_mm2", "tracking_rms_mm", "tip_max_mm", "effort", "steps",
+            "f_se_peak_1", "f_se_min_4"} <= set(header)
