@@ -6,6 +6,7 @@ from __future__ import annotations
 import subprocess
 import sys
 
+import equinox as eqx
 import jax
 import numpy as np
 import pytest
@@ -45,10 +46,9 @@ def test_checkpoint_reloads(short_run):
                                   jax.tree_util.tree_leaves(model), jax.tree_util.tree_leaves(result["model"]))
     assert all(same)
     env = envs.PhalangeTrack()
-    rows = evaluate(env, env.default_params, {"loaded": _agent.as_policy(model),
-                                              "trained": _agent.as_policy(result["model"])},
-                    episodes=2, baselines=())
-    assert rows["loaded"] == rows["trained"]
+    obs, _ = jax.vmap(env.reset, (0, None))(jax.random.split(jax.random.PRNGKey(0), 8), env.default_params)
+    act = eqx.filter_jit(lambda m, o: jax.vmap(m.act)(o))
+    assert np.array_equal(np.asarray(act(model, obs)), np.asarray(act(result["model"], obs)))
 
 
 def test_resume_continues(short_run, tmp_path):
@@ -65,6 +65,7 @@ def test_resume_continues(short_run, tmp_path):
     assert len(res["history"]) == cfg.iterations  # nothing left to run: same history back
 
 
+@pytest.mark.slow
 def test_trained_policy_beats_zero_and_random(short_run):
     _, _, result = short_run
     env = envs.PhalangeTrack()
