@@ -12,8 +12,6 @@ fraction of episodes terminated) and with --json writes it.
 
 from __future__ import annotations
 
-import argparse
-import sys
 from pathlib import Path
 
 import jax
@@ -83,13 +81,9 @@ def learning_curve(history, path, title="PPO", baselines: dict | None = None) ->
     write_atomic(path, buf.getvalue())
 
 
-class _Parser(argparse.ArgumentParser):
-    def error(self, message):
-        sys.stderr.write(f"{self.prog}: error: {message}\n")
-        raise SystemExit(2)
-
-
 def main(argv=None) -> int:
+    from .ppo import _Parser
+
     p = _Parser(prog="python -m train.evaluate", description=__doc__.split("\n\n")[0])
     p.add_argument("--checkpoint", help="checkpoint.eqx written by train.ppo (omit: baselines only)")
     p.add_argument("--env", choices=sorted(envs.ENVS), help="env (default: the checkpoint's)")
