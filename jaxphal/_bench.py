@@ -6,7 +6,9 @@ Sections (``--only``):
 - ``grad``: forward- and reverse-mode gradients of the 60 s flexion loss with respect to
   K_P and R_D, as multiples of one forward solve, with compile times;
 - ``sweep``: warm vmapped sweeps of 64 and 256 members in sims/s, next to a Python loop
-  over `simulate` and the SciPy reference, with peak memory.
+  over `simulate` and the SciPy reference, with peak memory;
+- ``env``: env steps/s of one Gymnasium env, a 64-env vector env and 256 JAX-native envs
+  stepped inside `lax.scan` (envs/bench.py).
 Timings are best-of-N wall clock on this machine.
 """
 
@@ -180,7 +182,13 @@ def bench_sweep(args) -> dict:
     return rows
 
 
-SECTIONS = {"simulate": bench_simulate, "grad": bench_grad, "sweep": bench_sweep}
+def bench_env(args) -> dict:
+    from envs.bench import bench_env as run  # envs/ sits beside jaxphal/ in the checkout
+
+    return run(args)
+
+
+SECTIONS = {"simulate": bench_simulate, "grad": bench_grad, "sweep": bench_sweep, "env": bench_env}
 
 
 def main(args) -> int:

@@ -373,7 +373,9 @@ def main(argv: list[str] | None = None) -> int:
         print(f"jaxphal: error: {e}", file=sys.stderr)
         return EXIT_FAILED
     except EquinoxRuntimeError as e:  # a runtime check inside a solve or its derivative
-        print(f"jaxphal: error: solve failed: {str(e).strip().splitlines()[0]}", file=sys.stderr)
+        from ._grad import runtime_reason
+
+        print(f"jaxphal: error: solve failed: {runtime_reason(e)}", file=sys.stderr)
         return EXIT_FAILED
     except OSError as e:
         print(f"jaxphal: error: {e.filename or ''}: {e.strerror or e}", file=sys.stderr)

@@ -282,7 +282,7 @@ def tune(
             value, grad = float(value), np.asarray(grad)
         except eqx.EquinoxRuntimeError as e:  # a check inside the solve or its AD fired
             value, terms, grad = math.nan, {n: math.nan for n in terms_names}, None
-            failure = str(e).strip().splitlines()[0]
+            failure = runtime_reason(e)
         if grad is None:
             rows.append([step, value, *(math.nan for _ in terms_names), *values_of(z),
                          math.nan])
@@ -329,6 +329,16 @@ def tune(
     if stopped:
         raise TuningStopped(f"{stopped}; best-so-far kept in {out}/best.toml")
     return summary
+
+
+def runtime_reason(e: Exception) -> str:
+    """One line for an `eqx.EquinoxRuntimeError` raised inside a solve or its AD."""
+    text = str(e)
+    for phrase in ("non-finite", "maximum number of", "singular"):
+        for line in text.splitlines():
+            if phrase in line:
+                return line.strip().rstrip(".")
+    return "a runtime check inside the solve failed"
 
 
 class TuningStopped(RuntimeError):
