@@ -11,6 +11,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from matplotlib.animation import FuncAnimation, PillowWriter  # noqa: E402
+from matplotlib.ticker import NullFormatter  # noqa: E402
 
 MM = 1e3
 _AXES = "xyz"
@@ -258,6 +259,7 @@ def sweep_figures(table, paths, out: Path, factorial: bool) -> list[str]:
         for axis, v in (("x", xs), ("y", ys)):
             if _log_spaced(v):
                 getattr(ax, f"set_{axis}scale")("log")
+                getattr(ax, f"{axis}axis").set_minor_formatter(NullFormatter())
     fig.tight_layout()
     _save(fig, out / "sweep_heatmap.png")
     return ["sweep_heatmap.png"]

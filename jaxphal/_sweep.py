@@ -302,9 +302,12 @@ def _table(grid, values, rows, n) -> dict[str, np.ndarray]:
     m = {name: np.concatenate([r[name] for r in done]) for name in done[0]} if done else {}
     count = len(next(iter(m.values()))) if m else 0
     table = {p: values[p][:count] for p in grid}
-    for name, col in m.items():
-        if name != "result":
-            table[name] = col
+    n_mtu = sum(name.startswith("f_se_peak_") for name in m)
+    order = ["tracking_mse_mm2", "tracking_rms_mm", "tip_max_mm", "effort", "steps"]
+    order += [f"f_se_{k}_{i}" for k in ("peak", "min") for i in range(1, n_mtu + 1)]
+    for name in order:
+        if name in m:
+            table[name] = m[name]
     codes = m.get("result", np.zeros(0, int))
     table["status"] = np.array([status_name(c) for c in codes], dtype=object)
     return table
@@ -315,5 +318,6 @@ def _results_csv(grid, values, rows, n) -> str:
     names = list(table)
     lines = [",".join(names)]
     for i in range(len(table["status"])):
-        lines.append(",".join(str(table[c][i]) if c == "status" else repr(float(table[c][i])) for c in names))
+        lines.append(",".join(str(table[c][i]) if c in ("status", "steps")
+                              else repr(float(table[c][i])) for c in names))
     return "\n".join(lines) + "\n"
