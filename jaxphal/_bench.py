@@ -127,6 +127,7 @@ def bench_sweep(args) -> dict:
     a Python loop over `simulate` and the SciPy reference, in sims/s."""
     import numpy as np
 
+    from ._config import set_param
     from ._solve import _solve_jit
     from ._sweep import _compiled, sweep
 
@@ -151,8 +152,6 @@ def bench_sweep(args) -> dict:
     loop_n = 8
     kps = np.geomspace(kp / 3, kp * 3, loop_n)
     compiled = _solve_jit.lower(cfg.params, cfg.options, False).compile()
-    from ._config import set_param
-
     params = [set_param(cfg.params, "controller.kp", k) for k in kps]
     jax.block_until_ready(compiled(params[0], cfg.options, False))
     loop = best_of(lambda: [compiled(p, cfg.options, False) for p in params], 2)
