@@ -217,7 +217,7 @@ def sweep(
     n = len(next(iter(values.values())))
     devices = list(jax.devices()) if devices is None else list(devices)
     n_dev = len(devices)
-    per_device = chunk or math.ceil(n / n_dev)
+    per_device = math.ceil(n / n_dev) if chunk is None else chunk
     if per_device < 1:
         raise ConfigError(f"--chunk: must be >= 1, got {per_device}")
     size = per_device * n_dev  # members per call
