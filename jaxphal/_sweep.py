@@ -4,8 +4,10 @@ Members are evaluated in chunks. Each chunk is one jit-compiled, vmapped call wh
 axis is sharded over all devices with `jax.sharding` (one CPU device by default, N under
 `XLA_FLAGS=--xla_force_host_platform_device_count=N`, every GPU, every host after
 `jax.distributed.initialize()`); XLA's SPMD partitioner gives each device its slice.
-Every device always gets the same number of members per call, so a member's numbers do
-not depend on how many devices share the work.
+Every device always gets the same number of members per call, so that a member's numbers
+do not depend on how many devices share the work. On CPU, sharding over several (virtual)
+devices is currently impractically slow (see README, Parameter sweeps); one device is the
+default there.
 """
 
 from __future__ import annotations
@@ -68,7 +70,7 @@ def parse_grid(text: str) -> tuple[str, np.ndarray]:
 
 
 def _setter(params: Params, name: str):
-    """(get, set) for a scalar entry of the traced leaf named `name` ('joint.kr[2]')."""
+    """(leaf path, index) of the scalar entry named `name` ('controller.kp', 'joint.kr[2]')."""
     m = _INDEX.match(name)
     if not m:
         raise ConfigError(f"--grid {name}: expected section.key or section.key[i]")
