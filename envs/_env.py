@@ -136,7 +136,8 @@ class PhalangeEnv:
             raise TypeError(f"make_params: unknown parameter {sorted(unknown)[0]!r}")
         values.update(overrides)
         ranges = values.pop("ranges")
-        plant0 = settle(physics, physics.controller.pretension, n_sub=self.n_sub)
+        plant0 = settle(physics, physics.controller.pretension, dt=float(values["dt"]),
+                        n_sub=self.n_sub)
         return EnvParams(physics=physics, plant0=plant0, ranges=ranges,
                          **{k: f(v) for k, v in values.items()})
 

@@ -139,8 +139,8 @@ def bench_sweep(args) -> dict:
         first = sweep(cfg, grid)
         exe = _compiled(cfg, (("controller.kp", ()),), False, tuple(jax.devices()), n)[0]
         mem = exe.memory_analysis()
-        warm = min(sweep(cfg, {"controller.kp": grid["controller.kp"] * (1 + 1e-6 * r)}).summary[
-            "wall_s"] for r in range(1, max(2, args.repeats // 2)))
+        warm = min(sweep(cfg, {"controller.kp": grid["controller.kp"] * (1 + 1e-6 * (r + 1))})
+                   .summary["wall_s"] for r in range(max(1, args.repeats // 2)))
         steps = first.table["steps"]
         rows[f"jaxphal sweep, {n} members"] = {
             "sims_per_s": n / warm, "warm_s": warm, "compile_s": first.summary["compile_s"],
@@ -166,13 +166,13 @@ def bench_sweep(args) -> dict:
     print(f"\n== sweep: K_P over [{kp / 3:g}, {kp * 3:g}] N/m, {args.config}, "
           f"{len(jax.devices())} device(s)")
     print(f"{'':34s} {'sims/s':>8s} {'wall [s]':>9s} {'compile [s]':>12s} {'steps':>11s} "
-          f"{'peak RSS [MB]':>14s}")
+          f"{'process peak RSS [MB]':>22s}")
     for label, r in rows.items():
         steps = f"{r['steps_min']}-{r['steps_max']}" if "steps_min" in r else "-"
         comp = f"{r['compile_s']:.1f}" if "compile_s" in r else "-"
         rss = f"{r['peak_rss_mb']:.0f}" if "peak_rss_mb" in r else "-"
         print(f"{label:34s} {r['sims_per_s']:8.2f} {r['warm_s']:9.2f} {comp:>12s} {steps:>11s} "
-              f"{rss:>14s}")
+              f"{rss:>22s}")
     best = max(r["sims_per_s"] for k, r in rows.items() if k.startswith("jaxphal"))
     for label, r in rows.items():
         if not label.startswith("jaxphal"):

@@ -281,7 +281,7 @@ def tune(
             value, terms, grad = step_fn(z)
             value, grad = float(value), np.asarray(grad)
         except eqx.EquinoxRuntimeError as e:  # a check inside the solve or its AD fired
-            value, terms, grad = math.nan, {n: math.nan for n in terms_names}, None
+            value, grad = math.nan, None
             failure = runtime_reason(e)
         if grad is None:
             rows.append([step, value, *(math.nan for _ in terms_names), *values_of(z),

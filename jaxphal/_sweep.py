@@ -180,10 +180,10 @@ class SweepResult:
     summary: dict
 
 
-def _fingerprint(config: Config, grid: dict[str, np.ndarray], zipped: bool, chunk: int) -> str:
+def _fingerprint(config: Config, grid: dict[str, np.ndarray], zipped: bool, size: int) -> str:
     blob = json.dumps(
         {"config": to_dict(config), "grid": {k: v.tolist() for k, v in grid.items()},
-         "zip": zipped, "chunk": chunk},
+         "zip": zipped, "members_per_call": size},
         sort_keys=True,
     )
     return hashlib.sha256(blob.encode()).hexdigest()[:16]
@@ -237,17 +237,20 @@ def sweep(
         out = Path(out)
         chunk_dir = out / "chunks"
         manifest = out / "sweep.json"
-        fp = _fingerprint(config, grid, zipped, per_device)
+        fp = _fingerprint(config, grid, zipped, size)
         if resume and manifest.exists():
             old = json.loads(manifest.read_text())
             if old.get("fingerprint") != fp:
-                raise ConfigError(f"--resume: {out} holds a different sweep (config, grid or --chunk changed)")
+                raise ConfigError(f"--resume: {out} holds a different sweep (config, grid, "
+                                  "--chunk or device count changed)")
+        elif resume and chunk_dir.exists() and any(chunk_dir.iterdir()):
+            raise ConfigError(f"--resume: {out}/sweep.json is missing; cannot match the chunks")
         elif not resume and chunk_dir.exists() and any(chunk_dir.iterdir()):
             raise ConfigError(f"--out {out}: holds an earlier sweep; pass --resume or use a new directory")
         if writer:
             chunk_dir.mkdir(parents=True, exist_ok=True)
             write_json(manifest, {"fingerprint": fp, "members": n, "zip": zipped,
-                                  "chunk_per_device": per_device,
+                                  "chunk_per_device": per_device, "devices": n_dev,
                                   "grid": {k: v.tolist() for k, v in grid.items()}})
     exe, batch, compile_s = _compiled(config, tuple(leaves), keep_trajectories, tuple(devices), size)
     rows: list[dict] = [None] * n_chunks
@@ -278,9 +281,9 @@ def sweep(
             buf = io.BytesIO()
             np.savez(buf, **metrics)
             write_atomic(path, buf.getvalue())
-            write_atomic(out / "results.csv", _results_csv(grid, values, rows, n))
+            write_atomic(out / "results.csv", _results_csv(grid, values, rows))
     wall = time.perf_counter() - t0
-    table = _table(grid, values, rows, n)
+    table = _table(grid, values, rows)
     summary = {
         "members": n,
         "failures": int(np.sum(table["status"] != "ok")),
@@ -299,7 +302,7 @@ def sweep(
     return SweepResult(table, trajectories, summary)
 
 
-def _table(grid, values, rows, n) -> dict[str, np.ndarray]:
+def _table(grid, values, rows) -> dict[str, np.ndarray]:
     done = [r for r in rows if r is not None]
     m = {name: np.concatenate([r[name] for r in done]) for name in done[0]} if done else {}
     count = len(next(iter(m.values()))) if m else 0
@@ -315,8 +318,8 @@ def _table(grid, values, rows, n) -> dict[str, np.ndarray]:
     return table
 
 
-def _results_csv(grid, values, rows, n) -> str:
-    table = _table(grid, values, rows, n)
+def _results_csv(grid, values, rows) -> str:
+    table = _table(grid, values, rows)
     names = list(table)
     lines = [",".join(names)]
     for i in range(len(table["status"])):

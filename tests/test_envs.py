@@ -158,7 +158,8 @@ def test_functional_env_jit_vmap_one_trace(track):
     assert len(traces) == 1
     assert r1.shape == (4, 10) and np.isfinite(np.asarray(r1)).all() and np.isfinite(np.asarray(r2)).all()
     # the per-env values matter: the same key with other f_max/dt gives other rewards
-    assert not np.allclose(np.asarray(r1[0]), np.asarray(r1[2]))
+    assert not np.allclose(np.asarray(r1[1]), np.asarray(r2[1]))  # dt 0.005 vs 0.01
+    assert not np.allclose(np.asarray(r1[3]), np.asarray(r2[3]))  # f_max 0.1 vs 0.2
 
 
 def test_divergence_terminates_with_reason(track):

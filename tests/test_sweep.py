@@ -158,6 +158,7 @@ def test_bad_grid_specs(spec, message):
         (["--grid", "controller.kp=1:2:0"], "empty range"),
         (["--grid", "controller.kp=1,2", "--grid", "controller.kp=3"], "twice"),
         (["--grid", "controller.kp=1,2", "--grid", "controller.rd=3", "--zip"], "same number"),
+        (["--grid", "controller.kp=1,2", "--chunk", "0"], "--chunk: must be >= 1"),
     ],
 )
 def test_sweep_cli_errors_are_one_line(args, message, tmp_path):

@@ -240,11 +240,12 @@ def train(cfg: PPOConfig, out: Path, *, resume=False, checkpoint_every=50, progr
         return {"ppo": dataclasses.asdict(cfg), "agent": dataclasses.asdict(acfg), "iteration": i,
                 "history": history}
 
+    offset = history[-1]["wall_s"] if history and start else 0.0  # time before a resume
     for i in bar:
         model, opt_state, carry, stats = iteration(model, opt_state, carry, jax.random.fold_in(key, i))
         s = {k: float(v) for k, v in stats.items()}
         row = {"iteration": i + 1, "env_steps": (i + 1) * cfg.num_envs * cfg.rollout,
-               "wall_s": time.perf_counter() - t0 + (history[-1]["wall_s"] if history and start else 0.0),
+               "wall_s": time.perf_counter() - t0 + offset,
                "episode_return": s["return_sum"] / s["episodes"] if s["episodes"] else float("nan"),
                **{k: s[k] for k in ("episodes", "terminated", "tip_error_mm", "pg_loss", "vf_loss", "std")}}
         history.append(row)
