@@ -46,6 +46,16 @@ def best_of(fn, repeats: int) -> float:
     return min(times)
 
 
+def reference_times(config_path, options, repeats: int) -> dict[str, float]:
+    """Best-of-`repeats` wall time [s] of the SciPy reference (LSODA, Radau) at the
+    solver tolerances of `options`."""
+    ref = _reference_module()
+    params = ref.load(config_path)
+    return {method: best_of(lambda m=method: ref.simulate(params, rtol=options.rtol,
+                                                           atol=options.atol, method=m), repeats)
+            for method in ("LSODA", "Radau")}
+
+
 def bench_simulate(args) -> dict:
     from ._solve import _solve_jit
 
@@ -64,12 +74,8 @@ def bench_simulate(args) -> dict:
             "rejected": int(traj.stats.num_rejected),
         }
     if not args.skip_reference:
-        ref = _reference_module()
-        params = ref.load(args.config)
-        o = cfg.options
-        for method in ("LSODA", "Radau"):
-            warm = best_of(lambda: ref.simulate(params, rtol=o.rtol, atol=o.atol, method=method),
-                           max(1, args.repeats // 2))
+        for method, warm in reference_times(args.config, cfg.options,
+                                            max(1, args.repeats // 2)).items():
             rows[f"SciPy reference ({method})"] = {"warm_s": warm}
     base = rows["jaxphal (dynamics only)"]["warm_s"]
     print(f"\n== simulate: {args.config}, t_end = {cfg.options.t_end:g} s, "
@@ -157,11 +163,7 @@ def bench_sweep(args) -> dict:
     loop = best_of(lambda: [compiled(p, cfg.options, False) for p in params], 2)
     rows[f"Python loop over simulate ({loop_n})"] = {"sims_per_s": loop_n / loop, "warm_s": loop}
     if not args.skip_reference:
-        ref = _reference_module()
-        rp = ref.load(args.config)
-        o = cfg.options
-        for method in ("LSODA", "Radau"):
-            t = best_of(lambda: ref.simulate(rp, rtol=o.rtol, atol=o.atol, method=method), 1)
+        for method, t in reference_times(args.config, cfg.options, 1).items():
             rows[f"SciPy reference ({method})"] = {"sims_per_s": 1 / t, "warm_s": t}
     print(f"\n== sweep: K_P over [{kp / 3:g}, {kp * 3:g}] N/m, {args.config}, "
           f"{len(jax.devices())} device(s)")
