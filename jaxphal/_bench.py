@@ -143,8 +143,9 @@ def bench_sweep(args) -> dict:
     for n in (64, 256):
         grid = {"controller.kp": np.geomspace(kp / 3, kp * 3, n)}
         first = sweep(cfg, grid)
-        exe = _compiled(cfg, (("controller.kp", ()),), False, tuple(jax.devices()), n)[0]
-        mem = exe.memory_analysis()
+        exes = _compiled(cfg, (("controller.kp", ()),), False, tuple(jax.devices()),
+                         first.summary["chunk_per_device"])[0]
+        mem = next(iter(exes.values())).memory_analysis()  # per device
         warm = min(sweep(cfg, {"controller.kp": grid["controller.kp"] * (1 + 1e-6 * (r + 1))})
                    .summary["wall_s"] for r in range(max(1, args.repeats // 2)))
         steps = first.table["steps"]

@@ -325,7 +325,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser(
         "sweep", help="vmapped parameter sweep over all devices; results.csv, figures",
         description="Simulate every member of a parameter grid, vmapped in chunks that are "
-        "sharded over all JAX devices. DIR gets results.csv (swept values, metrics, status "
+        "split over all JAX devices. DIR gets results.csv (swept values, metrics, status "
         "per member; rebuilt as each chunk finishes), chunks/, summary.json and a heat map "
         "(two swept parameters) or line plots (one). Interrupted? Rerun with --resume.",
     )

@@ -5,12 +5,16 @@ from __future__ import annotations
 import diffrax as dfx
 from diffrax._solver.runge_kutta import CalculateJacobian  # pinned diffrax range
 import equinox as eqx
+import equinox.internal as eqxi
 import jax
 import jax.numpy as jnp
+import lineax as lx
 import numpy as np
 import optimistix as optx
+from jax.custom_batching import custom_vmap
 from jax.flatten_util import ravel_pytree
 from jaxtyping import Array, Float, Int
+from lineax._solver.misc import pack_structures, ravel_vector, unravel_solution  # pinned range
 
 from ._dynamics import State, initial_state, observe, vector_field
 from ._params import Config, Options, Params
@@ -83,7 +87,52 @@ class Trajectory(eqx.Module):
 ROOT_FINDERS = ("newton", "chord", "chord-step")
 
 
-def _solver(options: Options):
+def _one_at_a_time(fn):
+    """`fn` whose vmap rule loops over the batch (`lax.map`) instead of batching it."""
+
+    @custom_vmap
+    def mapped(*args):
+        return fn(*args)
+
+    @mapped.def_vmap
+    def rule(axis_size, in_batched, *args):
+        args = tuple(a if b else jnp.broadcast_to(a, (axis_size, *jnp.shape(a)))
+                     for a, b in zip(args, in_batched))
+        out = jax.lax.map(lambda xs: mapped(*xs), args)
+        return out, jax.tree_util.tree_map(lambda _: True, out)
+
+    return mapped
+
+
+_lu_factor = _one_at_a_time(jax.scipy.linalg.lu_factor)
+_lu_solve = {trans: _one_at_a_time(lambda lu, piv, b, trans=trans:
+                                   jax.scipy.linalg.lu_solve((lu, piv), b, trans=trans))
+             for trans in (0, 1)}
+
+
+class MemberwiseLU(lx.LU):
+    """`lineax.LU` that, when vmapped, factorises and solves one member at a time.
+
+    Same LAPACK calls per member, hence the same numbers. Used by sweeps on several CPU
+    devices: jaxlib's batched LU spreads a batch over XLA's intra-op thread pool and
+    blocks on it, which deadlocks once every pool thread runs a device's share (one
+    thread per core, so two devices on two cores already hang).
+    """
+
+    def init(self, operator, options):
+        del options
+        if operator.in_size() != operator.out_size():
+            raise ValueError("MemberwiseLU: the operator must be square")
+        return _lu_factor(operator.as_matrix()), pack_structures(operator), eqxi.Static(False)
+
+    def compute(self, state, vector, options):
+        (lu, piv), structures, transpose = state
+        b = ravel_vector(vector, structures)
+        x = _lu_solve[1 if transpose.value else 0](lu, piv, b)
+        return unravel_solution(x, structures), lx.RESULTS.successful, {}
+
+
+def _solver(options: Options, memberwise_lu: bool = False):
     """The diffrax solver; implicit ones get the root finder `options.root_finder`:
 
     - "newton": full Newton, Jacobian at every iteration. Robust: with the Jacobian
@@ -105,9 +154,10 @@ def _solver(options: Options):
     if not issubclass(cls, dfx.AbstractImplicitSolver):
         return cls()
     tol = (options.rtol, options.atol, optx.rms_norm)
+    linear = {"linear_solver": MemberwiseLU()} if memberwise_lu else {}
     if options.root_finder == "newton":
-        return cls(root_finder=optx.Newton(*tol))
-    chord = dfx.VeryChord(*tol, kappa=0.5)
+        return cls(root_finder=optx.Newton(*tol, **linear))
+    chord = dfx.VeryChord(*tol, kappa=0.5, **linear)
     if options.root_finder == "chord":
         per_stage = type(f"{cls.__name__}PerStage", (cls,),
                          {"calculate_jacobian": CalculateJacobian.every_stage})
@@ -124,12 +174,15 @@ def solve(
     throw: bool = True,
     adjoint: dfx.AbstractAdjoint | None = None,
     progress: bool = False,
+    memberwise_lu: bool = False,
 ) -> Trajectory:
     """Integrate the model from rest over [0, t_end] and sample it every `save_dt`.
 
     Pure and jit-/vmap-/grad-compatible. With `throw=True` a failed solve raises at run
     time (`eqx.error_if`); with `throw=False` the failure is reported in
     `trajectory.stats.result` and the states after it are non-finite.
+    `memberwise_lu=True` makes a vmapped solve factorise one member at a time
+    (`MemberwiseLU`).
     """
     y0, unravel = ravel_pytree(initial_state(params, options.energy))
 
@@ -151,7 +204,7 @@ def solve(
         controller = dfx.ClipStepSizeController(controller, jump_ts=params.path.t_start[None])
     sol = dfx.diffeqsolve(
         dfx.ODETerm(field),
-        _solver(options),
+        _solver(options, memberwise_lu),
         t0=0.0,
         t1=options.t_end,
         dt0=None,

@@ -1,15 +1,16 @@
-"""Parameter sweeps: vmapped, chunked, resumable, sharded over every JAX device.
+"""Parameter sweeps: vmapped, chunked, resumable, split over every JAX device.
 
-Members are evaluated in chunks. Each chunk is one jit-compiled, vmapped call whose batch
-axis is sharded over all devices with `jax.sharding` (one CPU device by default, N under
-`XLA_FLAGS=--xla_force_host_platform_device_count=N`, every GPU, every host after
-`jax.distributed.initialize()`); XLA's SPMD partitioner gives each device its slice.
-Every device always gets the same number of members per call, so that a member's numbers
-do not depend on how many devices share the work. On CPU, sharding over several (virtual)
-devices is currently impractically slow (see README, Parameter sweeps); one device is the
-default there.
+Members are evaluated in chunks. Every device gets the same number of members of each
+chunk and runs them as one jit-compiled, vmapped call, compiled for that device; the
+devices run at once, each its own solver loop (one CPU device by default, N under
+`XLA_FLAGS=--xla_force_host_platform_device_count=N`, every GPU, and every host after
+`jax.distributed.initialize()`, each process feeding its own devices and the metrics
+all-gathered). A member's numbers do not depend on how many devices share the work.
+Why not one SPMD program over a sharded batch: every iteration of the solver's
+`while_loop`s then ends in a cross-device all-reduce of the loop condition, which made
+a 2-device CPU sweep 4x slower than one device here (and hang with more devices than
+cores).
 """
-
 from __future__ import annotations
 
 import dataclasses
@@ -21,13 +22,14 @@ import re
 import resource
 import time
 from collections.abc import Mapping
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax.sharding import Mesh, NamedSharding, PartitionSpec
+from jax.sharding import SingleDeviceSharding
 
 from . import _metrics
 from ._config import ConfigError, get_param, to_dict
@@ -125,48 +127,62 @@ def member_metrics(traj) -> dict:
 
 
 @functools.cache
-def _kernel(options, leaves, keep: bool, devices: tuple):
-    """jit(vmap(member)) with the member axis sharded over `devices`; cached, so a new
-    grid or new parameter values never recompile (only a new chunk shape does)."""
+def _kernel(options, leaves, keep: bool, memberwise_lu: bool):
+    """jit(vmap(member)); cached, so a new grid or new values never retrace."""
 
     def one(params, values):
-        traj = solve(_apply(params, leaves, values), options, throw=False)
+        traj = solve(_apply(params, leaves, values), options, throw=False,
+                     memberwise_lu=memberwise_lu)
         return member_metrics(traj), (traj if keep else None)
 
-    mesh = Mesh(np.array(devices), ("batch",))
-    batch = NamedSharding(mesh, PartitionSpec("batch"))
-    replicated = NamedSharding(mesh, PartitionSpec())
-    kernel = jax.jit(jax.vmap(one, in_axes=(None, 0)), in_shardings=(replicated, batch),
-                     out_shardings=batch)
-    return kernel, batch
+    return jax.jit(jax.vmap(one, in_axes=(None, 0)))
 
 
 _COMPILED: dict = {}
 
 
-def _compiled(config: Config, leaves, keep: bool, devices: tuple, size: int):
-    """(executable, batch sharding, compile seconds): compiled ahead of time once per
-    options, swept leaves, chunk size and parameter shapes, so values never recompile."""
-    spec = jax.tree_util.tree_map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype), config.params)
-    key = (config.options, leaves, keep, devices, size, jax.tree_util.tree_structure(spec),
-           tuple(jax.tree_util.tree_leaves(spec)))
-    if key not in _COMPILED:
-        kernel, batch = _kernel(config.options, leaves, keep, devices)
-        t0 = time.perf_counter()
-        exe = kernel.lower(spec, jax.ShapeDtypeStruct((size, len(leaves)), jnp.float64)).compile()
-        _COMPILED[key] = (exe, batch, time.perf_counter() - t0)
-        return _COMPILED[key]
-    exe, batch, _ = _COMPILED[key]
-    return exe, batch, 0.0
+def _compiled(config: Config, leaves, keep: bool, devices: tuple, per_device: int):
+    """({device: executable} for this process's devices, compile seconds): compiled ahead
+    of time once per options, swept leaves, chunk size and parameter shapes, so new values
+    never recompile. Several CPU devices factorise member by member (`MemberwiseLU`)."""
+    local = [d for d in devices if d.process_index == jax.process_index()]
+    memberwise = len(devices) > 1 and devices[0].platform == "cpu"
+    key = (config.options, leaves, keep, tuple(local), per_device, memberwise,
+           jax.tree_util.tree_structure(config.params),
+           tuple((x.shape, x.dtype) for x in jax.tree_util.tree_leaves(config.params)))
+    if key in _COMPILED:
+        return _COMPILED[key], 0.0
+    kernel = _kernel(config.options, leaves, keep, memberwise)
+    t0 = time.perf_counter()
+    exes = {}
+    for d in local:
+        on = SingleDeviceSharding(d)
+        spec = jax.tree_util.tree_map(
+            lambda x, on=on: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=on), config.params)
+        block = jax.ShapeDtypeStruct((per_device, len(leaves)), jnp.float64, sharding=on)
+        exes[d] = kernel.lower(spec, block).compile()
+    _COMPILED[key] = exes
+    return exes, time.perf_counter() - t0
 
 
-def _gather(tree):
-    """Device arrays -> NumPy on this process (all-gathered across hosts if several)."""
+def _run_chunk(exes: dict, params: dict, block: np.ndarray, devices: list, per_device: int):
+    """Every device of this process runs its `per_device` rows of `block`, all at once (one
+    dispatching thread per device: the CPU client runs a call on its caller's thread);
+    returns all rows as NumPy, gathered across processes when there are several."""
+
+    def run(i, d):
+        rows = jax.device_put(block[i * per_device:(i + 1) * per_device], d)
+        return jax.tree_util.tree_map(np.asarray, exes[d](params[d], rows))
+
+    jobs = [(i, d) for i, d in enumerate(devices) if d in exes]
+    with ThreadPoolExecutor(len(jobs)) as pool:
+        parts = list(pool.map(lambda job: run(*job), jobs))
+    local = jax.tree_util.tree_map(lambda *xs: np.concatenate(xs), *parts)
     if jax.process_count() > 1:
         from jax.experimental import multihost_utils
 
-        return multihost_utils.process_allgather(tree, tiled=True)
-    return jax.tree_util.tree_map(np.asarray, tree)
+        return multihost_utils.process_allgather(local, tiled=True)
+    return local
 
 
 # ------------------------------------------------------------------ sweep
@@ -218,6 +234,7 @@ def sweep(
     values = members(grid, zipped)
     n = len(next(iter(values.values())))
     devices = list(jax.devices()) if devices is None else list(devices)
+    devices.sort(key=lambda d: d.process_index)  # rows are gathered in process order
     n_dev = len(devices)
     per_device = math.ceil(n / n_dev) if chunk is None else chunk
     if per_device < 1:
@@ -252,7 +269,9 @@ def sweep(
             write_json(manifest, {"fingerprint": fp, "members": n, "zip": zipped,
                                   "chunk_per_device": per_device, "devices": n_dev,
                                   "grid": {k: v.tolist() for k, v in grid.items()}})
-    exe, batch, compile_s = _compiled(config, tuple(leaves), keep_trajectories, tuple(devices), size)
+    exes, compile_s = _compiled(config, tuple(leaves), keep_trajectories, tuple(devices),
+                                per_device)
+    params = {d: jax.device_put(config.params, d) for d in exes}
     rows: list[dict] = [None] * n_chunks
     trajs = [None] * n_chunks
     t0 = time.perf_counter()
@@ -268,8 +287,7 @@ def sweep(
         block = matrix[lo:hi]
         if hi - lo < size:  # pad the last chunk with copies of its last member
             block = np.concatenate([block, np.repeat(block[-1:], size - (hi - lo), axis=0)])
-        block = jax.make_array_from_callback(block.shape, batch, lambda i, b=block: b[i])
-        metrics, traj = _gather(exe(config.params, block))
+        metrics, traj = _run_chunk(exes, params, block, devices, per_device)
         metrics = {name: v[: hi - lo] for name, v in metrics.items()}
         rows[k] = metrics
         computed += hi - lo

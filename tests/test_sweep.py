@@ -9,6 +9,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import jax
 import numpy as np
 import pytest
 
@@ -74,19 +75,19 @@ def test_failing_member_is_isolated(config):
 
 def test_resume_after_interruption(config, table, tmp_path, monkeypatch):
     calls = {"n": 0}
-    gather = _sweep._gather
+    run_chunk = _sweep._run_chunk
 
-    def interrupted(tree):
+    def interrupted(*args):
         calls["n"] += 1
         if calls["n"] == 2:
             raise KeyboardInterrupt
-        return gather(tree)
+        return run_chunk(*args)
 
-    monkeypatch.setattr(_sweep, "_gather", interrupted)
+    monkeypatch.setattr(_sweep, "_run_chunk", interrupted)
     with pytest.raises(KeyboardInterrupt):
         sweep(config, GRID, chunk=2, out=tmp_path)
     assert sorted(p.name for p in (tmp_path / "chunks").iterdir()) == ["chunk_00000.npz"]
-    monkeypatch.setattr(_sweep, "_gather", gather)
+    monkeypatch.setattr(_sweep, "_run_chunk", run_chunk)
     resumed = sweep(config, GRID, chunk=2, out=tmp_path, resume=True)
     assert resumed.summary["computed_members"] == 2  # the first chunk was not redone
     for name, col in table.items():
@@ -111,13 +112,8 @@ print(json.dumps({k: [str(x) for x in v] if k == "status" else v.tolist() for k,
 """
 
 
-@pytest.mark.skipif(
-    os.environ.get("JAXPHAL_MULTIDEVICE") != "1",
-    reason="set JAXPHAL_MULTIDEVICE=1 to run: on this 2-core CPU the batch sharded over "
-    "virtual devices did not finish in 10 min (one device: ~2 s), see the sweep notes",
-)
 def test_four_devices_equal_one(config):
-    """Sharded over 4 (virtual CPU) devices, one member each, vs one device, one member
+    """Split over 4 (virtual CPU) devices, one member each, vs one device, one member
     per call: the same numbers, bit for bit."""
     env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4",
                JAX_PLATFORMS="cpu")
@@ -187,3 +183,23 @@ def test_sweep_cli_writes_results_summary_and_heatmap(tmp_path):
     assert header[:2] == ["controller.kp", "mtu.kse"] and header[-1] == "status"
     assert {"tracking_mse_mm2", "tracking_rms_mm", "tip_max_mm", "effort", "steps",
             "f_se_peak_1", "f_se_min_4"} <= set(header)
+
+
+def test_memberwise_lu_matches_lu():
+    """The member-by-member LU of multi-CPU-device sweeps solves like lineax's LU, bit for
+    bit, and the solutions satisfy A x = b."""
+    import lineax as lx
+
+    from jaxphal._solve import MemberwiseLU
+
+    rng = np.random.default_rng(0)
+    a = rng.normal(size=(5, 6, 6)) + 6 * np.eye(6)
+    b = rng.normal(size=(5, 6))
+
+    def solve_with(solver):
+        return jax.vmap(lambda a, b: lx.linear_solve(lx.MatrixLinearOperator(a), b,
+                                                     solver).value)(a, b)
+
+    x = np.asarray(solve_with(MemberwiseLU()))
+    np.testing.assert_array_equal(x, np.asarray(solve_with(lx.LU())))
+    np.testing.assert_allclose(np.einsum("nij,nj->ni", a, x), b, rtol=0, atol=1e-12)
