@@ -112,6 +112,7 @@ print(json.dumps({k: [str(x) for x in v] if k == "status" else v.tolist() for k,
 """
 
 
+@pytest.mark.slow  # ~2 min: four compiles in a subprocess
 def test_four_devices_equal_one(config):
     """Split over 4 (virtual CPU) devices, one member each, vs one device, one member
     per call: the same numbers, bit for bit."""
