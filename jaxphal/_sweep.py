@@ -11,6 +11,7 @@ Why not one SPMD program over a sharded batch: every iteration of the solver's
 a 2-device CPU sweep 4x slower than one device here (and hang with more devices than
 cores).
 """
+
 from __future__ import annotations
 
 import dataclasses
