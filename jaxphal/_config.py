@@ -91,7 +91,7 @@ SCHEMA: dict[str, dict[str, Spec]] = {
     },
     "solver": {
         "name": Spec("choice", "", "diffrax solver", default="kvaerno5",
-                     choices=("kvaerno3", "kvaerno4", "kvaerno5", "tsit5", "dopri5", "dopri8")),
+                     choices=("kvaerno3", "kvaerno4", "kvaerno5", "rodas4", "tsit5", "dopri5", "dopri8")),
         "root_finder": Spec("choice", "", "stage solves of implicit solvers: newton = "
                             "Jacobian every iteration (robust), chord = once per stage (cheaper), "
                             "chord-step = once per step (cheapest in vmapped sweeps)",

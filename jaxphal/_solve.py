@@ -5,20 +5,18 @@ from __future__ import annotations
 import diffrax as dfx
 from diffrax._solver.runge_kutta import CalculateJacobian  # pinned diffrax range
 import equinox as eqx
-import equinox.internal as eqxi
 import jax
 import jax.numpy as jnp
-import lineax as lx
 import numpy as np
 import optimistix as optx
-from jax.custom_batching import custom_vmap
 from jax.flatten_util import ravel_pytree
 from jaxtyping import Array, Float, Int
-from lineax._solver.misc import pack_structures, ravel_vector, unravel_solution  # pinned range
 
 from ._dynamics import State, initial_state, observe, vector_field
+from ._linalg import MemberwiseLU
 from ._params import Config, Options, Params
 from ._paths import desired_angle
+from ._rosenbrock import Rodas4
 
 RESULTS = dfx.RESULTS
 
@@ -27,6 +25,7 @@ SOLVERS = {
     "kvaerno3": dfx.Kvaerno3,
     "kvaerno4": dfx.Kvaerno4,
     "kvaerno5": dfx.Kvaerno5,
+    "rodas4": Rodas4,
     "tsit5": dfx.Tsit5,
     "dopri5": dfx.Dopri5,
     "dopri8": dfx.Dopri8,
@@ -87,51 +86,6 @@ class Trajectory(eqx.Module):
 ROOT_FINDERS = ("newton", "chord", "chord-step")
 
 
-def _one_at_a_time(fn):
-    """`fn` whose vmap rule loops over the batch (`lax.map`) instead of batching it."""
-
-    @custom_vmap
-    def mapped(*args):
-        return fn(*args)
-
-    @mapped.def_vmap
-    def rule(axis_size, in_batched, *args):
-        args = tuple(a if b else jnp.broadcast_to(a, (axis_size, *jnp.shape(a)))
-                     for a, b in zip(args, in_batched))
-        out = jax.lax.map(lambda xs: mapped(*xs), args)
-        return out, jax.tree_util.tree_map(lambda _: True, out)
-
-    return mapped
-
-
-_lu_factor = _one_at_a_time(jax.scipy.linalg.lu_factor)
-_lu_solve = {trans: _one_at_a_time(lambda lu, piv, b, trans=trans:
-                                   jax.scipy.linalg.lu_solve((lu, piv), b, trans=trans))
-             for trans in (0, 1)}
-
-
-class MemberwiseLU(lx.LU):
-    """`lineax.LU` that, when vmapped, factorises and solves one member at a time.
-
-    Same LAPACK calls per member, hence the same numbers. Used by sweeps on several CPU
-    devices: jaxlib's batched LU spreads a batch over XLA's intra-op thread pool and
-    blocks on it, which deadlocks once every pool thread runs a device's share (one
-    thread per core, so two devices on two cores already hang).
-    """
-
-    def init(self, operator, options):
-        del options
-        if operator.in_size() != operator.out_size():
-            raise ValueError("MemberwiseLU: the operator must be square")
-        return _lu_factor(operator.as_matrix()), pack_structures(operator), eqxi.Static(False)
-
-    def compute(self, state, vector, options):
-        (lu, piv), structures, transpose = state
-        b = ravel_vector(vector, structures)
-        x = _lu_solve[1 if transpose.value else 0](lu, piv, b)
-        return unravel_solution(x, structures), lx.RESULTS.successful, {}
-
-
 def _solver(options: Options, memberwise_lu: bool = False):
     """The diffrax solver; implicit ones get the root finder `options.root_finder`:
 
@@ -151,6 +105,8 @@ def _solver(options: Options, memberwise_lu: bool = False):
         raise ValueError(
             f"solver.name: unknown solver {options.solver!r}; expected one of {sorted(SOLVERS)}"
         ) from None
+    if cls is Rodas4:
+        return Rodas4(memberwise_lu=memberwise_lu)
     if not issubclass(cls, dfx.AbstractImplicitSolver):
         return cls()
     tol = (options.rtol, options.atol, optx.rms_norm)

@@ -191,7 +191,7 @@ def test_memberwise_lu_matches_lu():
     bit, and the solutions satisfy A x = b."""
     import lineax as lx
 
-    from jaxphal._solve import MemberwiseLU
+    from jaxphal._linalg import MemberwiseLU
 
     rng = np.random.default_rng(0)
     a = rng.normal(size=(5, 6, 6)) + 6 * np.eye(6)

@@ -1,0 +1,104 @@
+"""Rodas4: a stiffly accurate Rosenbrock method as a diffrax solver.
+
+Hairer & Wanner, Solving ODEs II (2nd ed., 1996), Sec. IV.7, coefficients of their
+code RODAS, in its transformed form: with W = I/(gamma h) - J, J = df/dy(t0, y0) and f_t = df/dt,
+
+    W k_i = f(t0 + c_i h, y0 + sum_j a_ij k_j) + sum_j (C_ij / h) k_j + d_i h f_t,
+
+i = 1..6, y1 = y0 + sum_j a_6j k_j + k6 and error estimate k6 (an embedded order-3
+solution). Order 4, L-stable, stiffly accurate; one Jacobian (forward mode, `jacfwd`)
+and one LU factorisation per step and no Newton iterations, so a vmapped step is a
+fixed sequence of array operations with no member waiting on another's iterations.
+Dense output: cubic Hermite from y and f at both ends (one more evaluation of f per
+step). Rodas4's own interpolant (built from the stages) loses its accuracy on very stiff
+components; the Hermite cubic only uses values on the smooth solution.
+"""
+
+from __future__ import annotations
+
+from typing import ClassVar
+
+import diffrax as dfx
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ._linalg import lu_factor, lu_solve
+
+_GAMMA = 0.25
+_C = np.array([0.0, 0.386, 0.21, 0.63, 1.0, 1.0])  # stage times c_i
+_D = np.array([0.25, -0.1043, 0.1035, -0.03620000000000023, 0.0, 0.0])  # d_i
+_A = [  # a_ij, j < i (stage 6 adds k5 to stage 5's argument: a_6j = a_5j, a_65 = 1)
+    [],
+    [1.544],
+    [0.9466785280815826, 0.2557011698983284],
+    [3.314825187068521, 2.896124015972201, 0.9986419139977817],
+    [1.221224509226641, 6.019134481288629, 12.53708332932087, -0.6878860361058950],
+    [1.221224509226641, 6.019134481288629, 12.53708332932087, -0.6878860361058950, 1.0],
+]
+_CC = [  # C_ij, j < i
+    [],
+    [-5.6688],
+    [-2.430093356833875, -0.2063599157091915],
+    [-0.1073529058151375, -9.594562251023355, -20.47028614809616],
+    [7.496443313967647, -10.24680431464352, -33.99990352819905, 11.70890893206160],
+    [8.083246795921522, -7.981132988064893, -31.52159432874371, 16.31930543123136,
+     -6.058818238834054],
+]
+
+
+class Rodas4(dfx.AbstractAdaptiveSolver):
+    """Rodas4 for an `ODETerm` whose state is a 1-D array (see the module docstring).
+
+    `memberwise_lu=True` factorises one member at a time when vmapped (see
+    `jaxphal._linalg`), for several CPU devices running at once.
+    """
+
+    term_structure: ClassVar = dfx.ODETerm
+    interpolation_cls: ClassVar = dfx.ThirdOrderHermitePolynomialInterpolation
+    memberwise_lu: bool = eqx.field(static=True, default=False)
+
+    def order(self, terms):
+        return 4
+
+    def error_order(self, terms):
+        return 4  # the error estimate k6 is O(h^4)
+
+    def init(self, terms, t0, t1, y0, args):
+        if jnp.ndim(y0) != 1:
+            raise ValueError(f"Rodas4: the state must be a 1-D array, got shape {jnp.shape(y0)}")
+        return None
+
+    def step(self, terms, t0, t1, y0, args, solver_state, made_jump):
+        del solver_state, made_jump
+        h = t1 - t0
+        f = lambda t, y: terms.vf(t, y, args)
+        # f, J and f_t from one linearisation in (t, y).
+        ty0 = jnp.concatenate([jnp.asarray(t0, y0.dtype)[None], y0])
+        f0, lin = jax.linearize(lambda ty: f(ty[0], ty[1:]), ty0)
+        jac_ty = jax.vmap(lin, out_axes=1)(jnp.eye(ty0.size, dtype=y0.dtype))
+        f_t, jac = jac_ty[:, 0], jac_ty[:, 1:]
+        w = jnp.eye(y0.size, dtype=y0.dtype) / (_GAMMA * h) - jac
+        lu = lu_factor(w, self.memberwise_lu)
+        ks = []
+        for i in range(6):
+            y = y0 + sum(a * k for a, k in zip(_A[i], ks))
+            fi = f0 if i == 0 else f(t0 + _C[i] * h, y)
+            rhs = fi + sum(c * k for c, k in zip(_CC[i], ks)) / h
+            if _D[i]:
+                rhs = rhs + (_D[i] * h) * f_t
+            ks.append(lu_solve(lu, rhs, self.memberwise_lu))
+        y1 = y + ks[5]
+        y_error = ks[5]
+        ok = jnp.all(jnp.isfinite(y1))
+        # A non-finite stage (e.g. a step into a region where the field overflows) is a
+        # rejected step with an infinite error, so the controller shrinks the step.
+        y1 = jnp.where(ok, y1, y0)
+        y_error = jnp.where(ok, y_error, jnp.inf)
+        f1 = jnp.where(ok, f(t1, y1), f0)
+        dense = dict(y0=y0, y1=y1, k0=h * f0, k1=h * f1)
+        return y1, y_error, dense, None, dfx.RESULTS.successful
+
+    def func(self, terms, t0, y0, args):
+        return terms.vf(t0, y0, args)
