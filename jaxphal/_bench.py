@@ -5,8 +5,9 @@ Sections (``--only``):
   suite's NumPy/SciPy reference (tests/reference.py) at the same tolerances;
 - ``grad``: forward- and reverse-mode gradients of the 60 s flexion loss with respect to
   K_P and R_D, as multiples of one forward solve, with compile times;
-- ``sweep``: warm vmapped sweeps of 64 and 256 members in sims/s, next to a Python loop
-  over `simulate` and the SciPy reference, with peak memory;
+- ``sweep``: warm vmapped sweeps of 64 and 256 members in sims/s, with the config's
+  solver and with Rodas4, next to a Python loop over `simulate` (each solver) and the
+  SciPy reference, with peak memory;
 - ``env``: env steps/s of one Gymnasium env, a 64-env vector env and 256 JAX-native envs
   stepped inside `lax.scan` (envs/bench.py).
 Timings are best-of-N wall clock on this machine.
@@ -129,42 +130,45 @@ def bench_grad(args) -> dict:
 
 
 def bench_sweep(args) -> dict:
-    """Warm sweeps of 64 and 256 members over K_P (one compiled chunk per size), next to
-    a Python loop over `simulate` and the SciPy reference, in sims/s."""
+    """Warm sweeps of 64 and 256 members over K_P (one compiled chunk per size) and a
+    Python loop over `simulate`, with the config's solver and with Rodas4, next to the
+    SciPy reference, in sims/s."""
     import numpy as np
 
     from ._config import set_param
     from ._solve import _solve_jit
     from ._sweep import _compiled, sweep
 
-    cfg = load_config(args.config, ["sim.energy=false"])
-    kp = float(cfg.params.controller.kp)
+    base = load_config(args.config, ["sim.energy=false"])
+    kp = float(base.params.controller.kp)
     rows = {}
-    for n in (64, 256):
-        grid = {"controller.kp": np.geomspace(kp / 3, kp * 3, n)}
-        first = sweep(cfg, grid)
-        exes = _compiled(cfg, (("controller.kp", ()),), False, tuple(jax.devices()),
-                         first.summary["chunk_per_device"])[0]
-        mem = next(iter(exes.values())).memory_analysis()  # per device
-        warm = min(sweep(cfg, {"controller.kp": grid["controller.kp"] * (1 + 1e-6 * (r + 1))})
-                   .summary["wall_s"] for r in range(max(1, args.repeats // 2)))
-        steps = first.table["steps"]
-        rows[f"jaxphal sweep, {n} members"] = {
-            "sims_per_s": n / warm, "warm_s": warm, "compile_s": first.summary["compile_s"],
-            "steps_min": int(steps.min()), "steps_max": int(steps.max()),
-            "failures": first.summary["failures"],
-            "peak_rss_mb": first.summary["peak_memory_mb"],
-            "xla_temp_mb": getattr(mem, "temp_size_in_bytes", 0) / 2**20 if mem else None,
-        }
-    loop_n = 8
-    kps = np.geomspace(kp / 3, kp * 3, loop_n)
-    compiled = _solve_jit.lower(cfg.params, cfg.options, False).compile()
-    params = [set_param(cfg.params, "controller.kp", k) for k in kps]
-    jax.block_until_ready(compiled(params[0], cfg.options, False))
-    loop = best_of(lambda: [compiled(p, cfg.options, False) for p in params], 2)
-    rows[f"Python loop over simulate ({loop_n})"] = {"sims_per_s": loop_n / loop, "warm_s": loop}
+    for solver in dict.fromkeys((base.options.solver, "rodas4")):
+        cfg = load_config(args.config, ["sim.energy=false", f"solver.name={solver}"])
+        for n in (64, 256):
+            grid = {"controller.kp": np.geomspace(kp / 3, kp * 3, n)}
+            first = sweep(cfg, grid)
+            exes = _compiled(cfg, (("controller.kp", ()),), False, tuple(jax.devices()),
+                             first.summary["chunk_per_device"])[0]
+            mem = next(iter(exes.values())).memory_analysis()  # per device
+            warm = min(sweep(cfg, {"controller.kp": grid["controller.kp"] * (1 + 1e-6 * (r + 1))})
+                       .summary["wall_s"] for r in range(max(1, args.repeats // 2)))
+            steps = first.table["steps"]
+            rows[f"sweep {solver}, {n} members"] = {
+                "sims_per_s": n / warm, "warm_s": warm, "compile_s": first.summary["compile_s"],
+                "steps_min": int(steps.min()), "steps_max": int(steps.max()),
+                "failures": first.summary["failures"],
+                "peak_rss_mb": first.summary["peak_memory_mb"],
+                "xla_temp_mb": getattr(mem, "temp_size_in_bytes", 0) / 2**20 if mem else None,
+            }
+        loop_n = 8
+        kps = np.geomspace(kp / 3, kp * 3, loop_n)
+        compiled = _solve_jit.lower(cfg.params, cfg.options, False).compile()
+        params = [set_param(cfg.params, "controller.kp", k) for k in kps]
+        jax.block_until_ready(compiled(params[0], cfg.options, False))
+        loop = best_of(lambda: [compiled(p, cfg.options, False) for p in params], 2)
+        rows[f"Python loop, {solver} ({loop_n})"] = {"sims_per_s": loop_n / loop, "warm_s": loop}
     if not args.skip_reference:
-        for method, t in reference_times(args.config, cfg.options, 1).items():
+        for method, t in reference_times(args.config, base.options, 1).items():
             rows[f"SciPy reference ({method})"] = {"sims_per_s": 1 / t, "warm_s": t}
     print(f"\n== sweep: K_P over [{kp / 3:g}, {kp * 3:g}] N/m, {args.config}, "
           f"{len(jax.devices())} device(s)")
@@ -176,11 +180,12 @@ def bench_sweep(args) -> dict:
         rss = f"{r['peak_rss_mb']:.0f}" if "peak_rss_mb" in r else "-"
         print(f"{label:34s} {r['sims_per_s']:8.2f} {r['warm_s']:9.2f} {comp:>12s} {steps:>11s} "
               f"{rss:>22s}")
-    best = max(r["sims_per_s"] for k, r in rows.items() if k.startswith("jaxphal"))
-    for label, r in rows.items():
-        if not label.startswith("jaxphal"):
-            r["sweep_speedup"] = best / r["sims_per_s"]
-            print(f"best sweep throughput vs {label}: {r['sweep_speedup']:.1f}x")
+    for solver in dict.fromkeys((base.options.solver, "rodas4")):
+        best = max(r["sims_per_s"] for k, r in rows.items() if k.startswith(f"sweep {solver},"))
+        for label, r in rows.items():
+            if not label.startswith("sweep"):
+                r.setdefault("sweep_speedup", {})[solver] = best / r["sims_per_s"]
+                print(f"best {solver} sweep vs {label}: {best / r['sims_per_s']:.1f}x")
     return rows
 
 
