@@ -71,9 +71,6 @@ class Body(eqx.Module):
     theta: Float[Array, "3"]  # rotational-coupling displacement theta_b [rad], body axes
 
 
-VIRTUAL_SIZE = 21 + 3  # leading entries of the flattened State: virtual Body and q_d
-
-
 class Muscles(eqx.Module):
     """Per-MTU states (MODEL.md Secs. 6-7), each of shape (n_mtu,)."""
 
@@ -95,13 +92,9 @@ class Ledger(eqx.Module):
 
 
 class State(eqx.Module):
-    """The model's state. The virtual phalange and its drive come first: their rates do
-    not depend on the real phalange or the MTUs (the emulated CNS only sees the command),
-    so the Jacobian of the flattened state is block lower triangular (`VIRTUAL_SIZE`)."""
-
     virtual: Body
-    q_d: Float[Array, "3"]  # drive spring displacement [m]
     real: Body
+    q_d: Float[Array, "3"]  # drive spring displacement [m]
     mtu: Muscles
     ledger: Ledger | None  # None when energy accounting is off
 
@@ -331,7 +324,7 @@ def evaluate(t, y: State, params: Params) -> tuple[State, Aux]:
             mtu.pe_a * (mtu.rest_length / mtu.pe_b * capped_exp_integral(strain) - m.q_pe)
         ),
     }
-    dy = State(virtual=virt.d_body, q_d=virt.qd_dot, real=act.d_body, mtu=d_mtu, ledger=d_ledger)
+    dy = State(virt.d_body, act.d_body, virt.qd_dot, d_mtu, d_ledger)
     aux = Aux(
         desired_tip=tip_d,
         command_tip=tip_d + offset,

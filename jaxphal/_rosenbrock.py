@@ -51,16 +51,12 @@ _CC = [  # C_ij, j < i
 class Rodas4(dfx.AbstractAdaptiveSolver):
     """Rodas4 for an `ODETerm` whose state is a 1-D array (see the module docstring).
 
-    `split=m` declares that the rates of the first m states do not depend on the others
-    (J[:m, m:] = 0): W is then block lower triangular and its two diagonal blocks are
-    factorised and solved separately (for m ~ n/2 about a quarter of the LU work).
     `memberwise_lu=True` factorises one member at a time when vmapped (see
     `jaxphal._linalg`), for several CPU devices running at once.
     """
 
     term_structure: ClassVar = dfx.ODETerm
     interpolation_cls: ClassVar = dfx.ThirdOrderHermitePolynomialInterpolation
-    split: int = eqx.field(static=True, default=0)
     memberwise_lu: bool = eqx.field(static=True, default=False)
 
     def order(self, terms):
@@ -84,7 +80,7 @@ class Rodas4(dfx.AbstractAdaptiveSolver):
         jac_ty = jax.vmap(lin, out_axes=1)(jnp.eye(ty0.size, dtype=y0.dtype))
         f_t, jac = jac_ty[:, 0], jac_ty[:, 1:]
         w = jnp.eye(y0.size, dtype=y0.dtype) / (_GAMMA * h) - jac
-        solve = self._factor(w)
+        lu = lu_factor(w, self.memberwise_lu)
         ks = []
         for i in range(6):
             y = y0 + sum(a * k for a, k in zip(_A[i], ks))
@@ -92,7 +88,7 @@ class Rodas4(dfx.AbstractAdaptiveSolver):
             rhs = fi + sum(c * k for c, k in zip(_CC[i], ks)) / h
             if _D[i]:
                 rhs = rhs + (_D[i] * h) * f_t
-            ks.append(solve(rhs))
+            ks.append(lu_solve(lu, rhs, self.memberwise_lu))
         y1 = y + ks[5]
         y_error = ks[5]
         ok = jnp.all(jnp.isfinite(y1))
@@ -103,20 +99,6 @@ class Rodas4(dfx.AbstractAdaptiveSolver):
         f1 = jnp.where(ok, f(t1, y1), f0)
         dense = dict(y0=y0, y1=y1, k0=h * f0, k1=h * f1)
         return y1, y_error, dense, None, dfx.RESULTS.successful
-
-    def _factor(self, w):
-        """x -> W^-1 x, by blocks when `split` is set."""
-        m, mw = self.split, self.memberwise_lu
-        if not 0 < m < w.shape[0]:
-            lu = lu_factor(w, mw)
-            return lambda r: lu_solve(lu, r, mw)
-        lu1, lu2, w21 = lu_factor(w[:m, :m], mw), lu_factor(w[m:, m:], mw), w[m:, :m]
-
-        def solve(r):
-            x1 = lu_solve(lu1, r[:m], mw)
-            return jnp.concatenate([x1, lu_solve(lu2, r[m:] - w21 @ x1, mw)])
-
-        return solve
 
     def func(self, terms, t0, y0, args):
         return terms.vf(t0, y0, args)

@@ -12,7 +12,7 @@ import optimistix as optx
 from jax.flatten_util import ravel_pytree
 from jaxtyping import Array, Float, Int
 
-from ._dynamics import VIRTUAL_SIZE, State, initial_state, observe, vector_field
+from ._dynamics import State, initial_state, observe, vector_field
 from ._linalg import MemberwiseLU
 from ._params import Config, Options, Params
 from ._paths import desired_angle
@@ -106,7 +106,7 @@ def _solver(options: Options, memberwise_lu: bool = False):
             f"solver.name: unknown solver {options.solver!r}; expected one of {sorted(SOLVERS)}"
         ) from None
     if cls is Rodas4:
-        return Rodas4(split=VIRTUAL_SIZE, memberwise_lu=memberwise_lu)
+        return Rodas4(memberwise_lu=memberwise_lu)
     if not issubclass(cls, dfx.AbstractImplicitSolver):
         return cls()
     tol = (options.rtol, options.atol, optx.rms_norm)

@@ -75,35 +75,6 @@ def test_memberwise_lu_gives_identical_steps():
     np.testing.assert_array_equal(np.asarray(step(Rodas4())), np.asarray(step(Rodas4(memberwise_lu=True))))
 
 
-def test_split_factorisation_matches_full():
-    """With J[:m, m:] = 0 the block factorisation (`split=m`) gives the full LU's step."""
-    term = dfx.ODETerm(lambda t, y, args: jnp.concatenate(
-        [-3.0 * y[:2] + jnp.sin(t), -50.0 * y[2:] * (1 + y[2:] ** 2) + y[0] * y[1]]))
-    y0 = jnp.array([1.0, -0.5, 0.3, 2.0, -1.0])
-    full = Rodas4().step(term, 0.0, 0.2, y0, None, None, False)[:2]
-    split = Rodas4(split=2).step(term, 0.0, 0.2, y0, None, None, False)[:2]
-    np.testing.assert_allclose(np.asarray(split), np.asarray(full), rtol=1e-12, atol=1e-15)
-
-
-@pytest.mark.parametrize("case", ["flexion", "adduction", "circumduction"])
-def test_virtual_rates_do_not_depend_on_the_real_states(case):
-    """The structure `split=VIRTUAL_SIZE` relies on: the first VIRTUAL_SIZE rates (virtual
-    phalange, drive) are independent of the rest, at a random perturbed state."""
-    from jax.flatten_util import ravel_pytree
-
-    from conftest import config_path
-    from jaxphal import load_config
-    from jaxphal._dynamics import VIRTUAL_SIZE, initial_state, vector_field
-
-    params = load_config(config_path(case)).params
-    y0, unravel = ravel_pytree(initial_state(params, True))
-    y = y0 + 1e-3 * np.random.default_rng(0).standard_normal(y0.size)
-    jac = np.asarray(jax.jacfwd(
-        lambda y: ravel_pytree(vector_field(15.0, unravel(y), params))[0])(y))
-    assert np.all(jac[:VIRTUAL_SIZE, VIRTUAL_SIZE:] == 0)
-    assert np.abs(jac[VIRTUAL_SIZE:, :VIRTUAL_SIZE]).max() > 0
-
-
 def test_state_must_be_flat():
     with pytest.raises(ValueError, match="1-D array"):
         Rodas4().init(NONLINEAR, 0.0, 1.0, jnp.ones((2, 2)), None)
