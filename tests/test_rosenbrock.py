@@ -91,3 +91,22 @@ def test_shipped_cases_match_reference_with_rodas4(case):
         rel = (np.abs(getattr(ours, name) - ref[name]).max(axis=0)
                / np.abs(ref[name]).max(axis=0)).max()
         assert rel < EXT_RTOL, f"{case} {name}: relative error {rel:.3g}"
+
+
+def test_vmapped_sweep_rows_equal_single_solves():
+    """A Rodas4 sweep (vmapped solve) gives each member's own solve, to the accuracy of
+    two rtol-1e-9 solutions (test_sweep.py's ROW_RTOL)."""
+    import jaxphal
+    from jaxphal import _metrics
+    from jaxphal._config import set_param
+    from test_sweep import FAST, ROOT, ROW_RTOL
+
+    config = jaxphal.load_config(ROOT / "configs" / "flexion_fast.toml",
+                                 [*FAST, "solver.name=rodas4"])
+    kps = np.array([300.0, 3000.0])
+    table = jaxphal.sweep(config, {"controller.kp": kps}).table
+    assert list(table["status"]) == ["ok", "ok"]
+    for i, kp in enumerate(kps):
+        traj = jaxphal.solve(set_param(config.params, "controller.kp", kp), config.options)
+        np.testing.assert_allclose(table["tracking_mse_mm2"][i],
+                                   float(_metrics.tracking_mse_mm2(traj)), rtol=ROW_RTOL)
