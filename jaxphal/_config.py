@@ -90,8 +90,10 @@ SCHEMA: dict[str, dict[str, Spec]] = {
                         default=()),
     },
     "solver": {
-        "name": Spec("choice", "", "diffrax solver", default="kvaerno5",
-                     choices=("kvaerno3", "kvaerno4", "kvaerno5", "rodas4", "tsit5", "dopri5", "dopri8")),
+        "name": Spec("choice", "", "solver: diffrax's, or rodas4 (Rosenbrock, fastest for "
+                     "forward runs and sweeps)", default="kvaerno5",
+                     choices=("kvaerno3", "kvaerno4", "kvaerno5", "rodas4", "tsit5", "dopri5",
+                              "dopri8")),
         "root_finder": Spec("choice", "", "stage solves of implicit solvers: newton = "
                             "Jacobian every iteration (robust), chord = once per stage (cheaper), "
                             "chord-step = once per step (cheapest in vmapped sweeps)",

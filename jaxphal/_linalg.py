@@ -2,7 +2,8 @@
 
 jaxlib's batched CPU LU spreads a batch over XLA's intra-op thread pool and blocks on
 it, which deadlocks once every pool thread runs a device's share (one thread per core,
-so two CPU devices on two cores already hang). The memberwise variants make the same
+so two CPU devices on two cores already hang; so do two independent batched LUs in one
+program on one device, which XLA runs at once). The memberwise variants make the same
 LAPACK call per member, hence the same numbers, one member at a time.
 """
 
@@ -38,8 +39,10 @@ def _solve(lu, piv, b, trans):
 
 
 _memberwise_factor = _one_at_a_time(jax.scipy.linalg.lu_factor)
-_memberwise_solve = {trans: _one_at_a_time(lambda lu, piv, b, trans=trans: _solve(lu, piv, b, trans))
-                     for trans in (0, 1)}
+_memberwise_solve = {
+    trans: _one_at_a_time(lambda lu, piv, b, trans=trans: _solve(lu, piv, b, trans))
+    for trans in (0, 1)
+}
 
 
 def lu_factor(a, memberwise: bool = False):

@@ -1,14 +1,16 @@
 """Rodas4: a stiffly accurate Rosenbrock method as a diffrax solver.
 
-Hairer & Wanner, Solving ODEs II (2nd ed., 1996), Sec. IV.7, coefficients of their
-code RODAS, in its transformed form: with W = I/(gamma h) - J, J = df/dy(t0, y0) and f_t = df/dt,
+Hairer & Wanner, Solving ODEs II (2nd ed., 1996), Sec. IV.7, with the coefficients of
+their code RODAS in its transformed form: with W = I/(gamma h) - J, J = df/dy(t0, y0)
+and f_t = df/dt(t0, y0),
 
     W k_i = f(t0 + c_i h, y0 + sum_j a_ij k_j) + sum_j (C_ij / h) k_j + d_i h f_t,
 
 i = 1..6, y1 = y0 + sum_j a_6j k_j + k6 and error estimate k6 (an embedded order-3
-solution). Order 4, L-stable, stiffly accurate; one Jacobian (forward mode, `jacfwd`)
-and one LU factorisation per step and no Newton iterations, so a vmapped step is a
-fixed sequence of array operations with no member waiting on another's iterations.
+solution). Order 4, L-stable, stiffly accurate; one Jacobian (J and f_t from one
+`jax.linearize`, applied to the unit vectors), one LU factorisation per step and no
+Newton iterations, so a vmapped step is a fixed sequence of array operations with no
+member waiting on another's iterations.
 Dense output: cubic Hermite from y and f at both ends (one more evaluation of f per
 step). Rodas4's own interpolant (built from the stages) loses its accuracy on very stiff
 components; the Hermite cubic only uses values on the smooth solution.

@@ -72,7 +72,8 @@ def test_memberwise_lu_gives_identical_steps():
         return jax.vmap(lambda k: solver.step(term, 0.0, 0.3, jnp.array([1.0, 0.5, -0.2]), k,
                                               None, False)[:2])(ks)
 
-    np.testing.assert_array_equal(np.asarray(step(Rodas4())), np.asarray(step(Rodas4(memberwise_lu=True))))
+    np.testing.assert_array_equal(np.asarray(step(Rodas4())),
+                                  np.asarray(step(Rodas4(memberwise_lu=True))))
 
 
 def test_state_must_be_flat():
