@@ -4,7 +4,7 @@ Sections (``--only``):
 - ``simulate``: one warm 60 s flexion solve and its compile time, next to the test
   suite's NumPy/SciPy reference (tests/reference.py) at the same tolerances;
 - ``grad``: forward- and reverse-mode gradients of the 60 s flexion loss with respect to
-  K_P and R_D, as multiples of one forward solve, with compile times;
+  K_P and R_D, as multiples of one forward solve, with compile times (tracing and XLA apart);
 - ``sweep``: warm vmapped sweeps of 64 and 256 members in sims/s, with the config's
   solver and with Rodas4, next to a Python loop over `simulate` (each solver) and the
   SciPy reference, with peak memory;
@@ -116,16 +116,21 @@ def bench_grad(args) -> dict:
     rows = {}
     for label, fn in fns.items():
         t0 = time.perf_counter()
-        compiled = fn.lower(theta).compile()
-        compile_s = time.perf_counter() - t0
+        lowered = fn.trace(theta).lower()
+        t1 = time.perf_counter()
+        compiled = lowered.compile()
+        t2 = time.perf_counter()
         rows[label] = {"warm_s": best_of(lambda: compiled(theta), args.repeats),
-                       "compile_s": compile_s}
+                       "compile_s": t2 - t0, "trace_s": t1 - t0, "xla_compile_s": t2 - t1}
     base = rows["loss (forward solve)"]["warm_s"]
     print(f"\n== grad: d tracking_mse_mm2 / d (K_P, R_D), {args.config}, best of {args.repeats}")
-    print(f"{'':34s} {'warm [s]':>10s} {'compile [s]':>12s} {'x forward solve':>16s}")
+    print(f"{'':34s} {'warm [s]':>10s} {'compile [s]':>12s} {'(trace + XLA)':>14s} "
+          f"{'x forward solve':>16s}")
     for label, r in rows.items():
         r["ratio_vs_solve"] = r["warm_s"] / base
-        print(f"{label:34s} {r['warm_s']:10.3f} {r['compile_s']:12.1f} {r['ratio_vs_solve']:15.2f}x")
+        split = f"{r['trace_s']:.1f} + {r['xla_compile_s']:.1f}"
+        print(f"{label:34s} {r['warm_s']:10.3f} {r['compile_s']:12.1f} {split:>14s} "
+              f"{r['ratio_vs_solve']:15.2f}x")
     return rows
 
 
