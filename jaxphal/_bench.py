@@ -4,7 +4,8 @@ Sections (``--only``):
 - ``simulate``: one warm 60 s flexion solve and its compile time, next to the test
   suite's NumPy/SciPy reference (tests/reference.py) at the same tolerances;
 - ``grad``: forward- and reverse-mode gradients of the 60 s flexion loss with respect to
-  K_P and R_D, as multiples of one forward solve, with compile times (tracing and XLA apart);
+  K_P and R_D, as multiples of one forward solve, with compile times (JAX's tracing and
+  lowering, and XLA's compile, apart);
 - ``sweep``: warm vmapped sweeps of 64 and 256 members in sims/s, with the config's
   solver and with Rodas4, next to a Python loop over `simulate` (each solver) and the
   SciPy reference, with peak memory;
@@ -121,14 +122,14 @@ def bench_grad(args) -> dict:
         compiled = lowered.compile()
         t2 = time.perf_counter()
         rows[label] = {"warm_s": best_of(lambda: compiled(theta), args.repeats),
-                       "compile_s": t2 - t0, "trace_s": t1 - t0, "xla_compile_s": t2 - t1}
+                       "compile_s": t2 - t0, "jax_s": t1 - t0, "xla_compile_s": t2 - t1}
     base = rows["loss (forward solve)"]["warm_s"]
     print(f"\n== grad: d tracking_mse_mm2 / d (K_P, R_D), {args.config}, best of {args.repeats}")
-    print(f"{'':34s} {'warm [s]':>10s} {'compile [s]':>12s} {'(trace + XLA)':>14s} "
+    print(f"{'':34s} {'warm [s]':>10s} {'compile [s]':>12s} {'(JAX + XLA)':>14s} "
           f"{'x forward solve':>16s}")
     for label, r in rows.items():
         r["ratio_vs_solve"] = r["warm_s"] / base
-        split = f"{r['trace_s']:.1f} + {r['xla_compile_s']:.1f}"
+        split = f"{r['jax_s']:.1f} + {r['xla_compile_s']:.1f}"
         print(f"{label:34s} {r['warm_s']:10.3f} {r['compile_s']:12.1f} {split:>14s} "
               f"{r['ratio_vs_solve']:15.2f}x")
     return rows
