@@ -92,9 +92,13 @@ class Ledger(eqx.Module):
 
 
 class State(eqx.Module):
+    """The model's state, in causal order: the emulated CNS (virtual body, drive spring)
+    evolves on its own, the plant (real body, MTUs) is driven by it, and the ledger
+    integrates what both do. Rodas4 relies on this order (`solve`'s `blocks`)."""
+
     virtual: Body
-    real: Body
     q_d: Float[Array, "3"]  # drive spring displacement [m]
+    real: Body
     mtu: Muscles
     ledger: Ledger | None  # None when energy accounting is off
 
@@ -324,7 +328,7 @@ def evaluate(t, y: State, params: Params) -> tuple[State, Aux]:
             mtu.pe_a * (mtu.rest_length / mtu.pe_b * capped_exp_integral(strain) - m.q_pe)
         ),
     }
-    dy = State(virt.d_body, act.d_body, virt.qd_dot, d_mtu, d_ledger)
+    dy = State(virtual=virt.d_body, q_d=virt.qd_dot, real=act.d_body, mtu=d_mtu, ledger=d_ledger)
     aux = Aux(
         desired_tip=tip_d,
         command_tip=tip_d + offset,

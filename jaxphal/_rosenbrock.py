@@ -50,9 +50,22 @@ _CC = [  # C_ij, j < i
 ]
 
 
+def _after(x, dep):
+    """`x`, made to depend on `dep` (x + 0 * dep; XLA does not fold a float 0 * d), so a
+    batched LAPACK call on `x` runs after the one that made `dep`: two at once deadlock
+    jaxlib's CPU kernels (see `jaxphal._linalg`)."""
+    return x + 0.0 * dep
+
+
 class Rodas4(dfx.AbstractAdaptiveSolver):
     """Rodas4 for an `ODETerm` whose state is a 1-D array (see the module docstring).
 
+    `blocks` = (b_1, ..., b_m) declares the Jacobian block lower triangular: y[:b_1]
+    evolves on its own, y[b_1:b_2] depends only on y[:b_2], and so on, and y[b_m:] is a
+    quadrature that nothing depends on (its Jacobian columns are zero). W is then
+    factorised block by block (m LUs, the quadrature block is I / (gamma h)) and the
+    stages solved by forward substitution over the blocks: the same numbers as one LU up
+    to rounding, at a fraction of the cost. The default () is one dense block.
     `memberwise_lu=True` factorises one member at a time when vmapped (see
     `jaxphal._linalg`), for several CPU devices running at once.
     """
@@ -60,6 +73,7 @@ class Rodas4(dfx.AbstractAdaptiveSolver):
     term_structure: ClassVar = dfx.ODETerm
     interpolation_cls: ClassVar = dfx.ThirdOrderHermitePolynomialInterpolation
     memberwise_lu: bool = eqx.field(static=True, default=False)
+    blocks: tuple[int, ...] = eqx.field(static=True, default=())
 
     def order(self, terms):
         return 4
@@ -70,19 +84,51 @@ class Rodas4(dfx.AbstractAdaptiveSolver):
     def init(self, terms, t0, t1, y0, args):
         if jnp.ndim(y0) != 1:
             raise ValueError(f"Rodas4: the state must be a 1-D array, got shape {jnp.shape(y0)}")
+        b = self.blocks
+        if b and not (0 < b[0] and all(x < y for x, y in zip(b, b[1:])) and b[-1] <= y0.size):
+            raise ValueError(f"Rodas4: blocks {b} must increase within (0, {y0.size}]")
         return None
+
+    def _linear_solver(self, jac, h):
+        """solve(r) = W^-1 r for W = I / (gamma h) - jac, block by block."""
+        n = jac.shape[0]
+        bounds = self.blocks or (n,)
+        spans = list(zip((0, *bounds[:-1]), bounds))
+        factors = []
+        for lo, hi in spans:
+            w = jnp.eye(hi - lo, dtype=jac.dtype) / (_GAMMA * h) - jac[lo:hi, lo:hi]
+            if factors:
+                w = _after(w, factors[-1][0][0, 0])
+            factors.append(lu_factor(w, self.memberwise_lu))
+
+        def solve(r):
+            if len(factors) > 1:
+                r = _after(r, factors[-1][0][0, 0])
+            xs = []
+            for (lo, hi), lu in zip(spans, factors):
+                ri = r[lo:hi]
+                if xs:  # + J[block, :lo] x[:lo], written out (no batched dot)
+                    ri = ri + jnp.sum(jac[lo:hi, :lo] * jnp.concatenate(xs), axis=1)
+                xs.append(lu_solve(lu, ri, self.memberwise_lu))
+            x = jnp.concatenate(xs)
+            if bounds[-1] < n:  # the quadrature: W = I / (gamma h) there
+                tail = r[bounds[-1]:] + jnp.sum(jac[bounds[-1]:] * x, axis=1)
+                x = jnp.concatenate([x, (_GAMMA * h) * tail])
+            return x
+
+        return solve
 
     def step(self, terms, t0, t1, y0, args, solver_state, made_jump):
         del solver_state, made_jump
         h = t1 - t0
         f = lambda t, y: terms.vf(t, y, args)
-        # f, J and f_t from one linearisation in (t, y).
+        # f, J and f_t from one linearisation in (t, y); the quadrature's columns are 0.
+        n_cols = (self.blocks or (y0.size,))[-1]
         ty0 = jnp.concatenate([jnp.asarray(t0, y0.dtype)[None], y0])
         f0, lin = jax.linearize(lambda ty: f(ty[0], ty[1:]), ty0)
-        jac_ty = jax.vmap(lin, out_axes=1)(jnp.eye(ty0.size, dtype=y0.dtype))
+        jac_ty = jax.vmap(lin, out_axes=1)(jnp.eye(n_cols + 1, ty0.size, dtype=y0.dtype))
         f_t, jac = jac_ty[:, 0], jac_ty[:, 1:]
-        w = jnp.eye(y0.size, dtype=y0.dtype) / (_GAMMA * h) - jac
-        lu = lu_factor(w, self.memberwise_lu)
+        solve = self._linear_solver(jac, h)
         ks = []
         for i in range(6):
             y = y0 + sum(a * k for a, k in zip(_A[i], ks))
@@ -90,7 +136,7 @@ class Rodas4(dfx.AbstractAdaptiveSolver):
             rhs = fi + sum(c * k for c, k in zip(_CC[i], ks)) / h
             if _D[i]:
                 rhs = rhs + (_D[i] * h) * f_t
-            ks.append(lu_solve(lu, rhs, self.memberwise_lu))
+            ks.append(solve(rhs))
         y1 = y + ks[5]
         y_error = ks[5]
         ok = jnp.all(jnp.isfinite(y1))

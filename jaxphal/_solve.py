@@ -13,7 +13,7 @@ from jax.flatten_util import ravel_pytree
 from jaxtyping import Array, Float, Int
 
 from ._dynamics import State, initial_state, observe, vector_field
-from ._linalg import MemberwiseLU
+from ._linalg import LU
 from ._params import Config, Options, Params
 from ._paths import desired_angle
 from ._rosenbrock import Rodas4
@@ -86,7 +86,7 @@ class Trajectory(eqx.Module):
 ROOT_FINDERS = ("newton", "chord", "chord-step")
 
 
-def _solver(options: Options, memberwise_lu: bool = False):
+def _solver(options: Options, memberwise_lu: bool = False, blocks: tuple[int, ...] = ()):
     """The diffrax solver; implicit ones get the root finder `options.root_finder`:
 
     - "newton": full Newton, Jacobian at every iteration. Robust: with the Jacobian
@@ -106,11 +106,11 @@ def _solver(options: Options, memberwise_lu: bool = False):
             f"solver.name: unknown solver {options.solver!r}; expected one of {sorted(SOLVERS)}"
         ) from None
     if cls is Rodas4:
-        return Rodas4(memberwise_lu=memberwise_lu)
+        return Rodas4(memberwise_lu=memberwise_lu, blocks=blocks)
     if not issubclass(cls, dfx.AbstractImplicitSolver):
         return cls()
     tol = (options.rtol, options.atol, optx.rms_norm)
-    linear = {"linear_solver": MemberwiseLU()} if memberwise_lu else {}
+    linear = {"linear_solver": LU(memberwise=memberwise_lu)}
     if options.root_finder == "newton":
         return cls(root_finder=optx.Newton(*tol, **linear))
     chord = dfx.VeryChord(*tol, kappa=0.5, **linear)
@@ -138,7 +138,7 @@ def solve(
     time (`eqx.error_if`); with `throw=False` the failure is reported in
     `trajectory.stats.result` and the states after it are non-finite.
     `memberwise_lu=True` makes a vmapped solve factorise one member at a time
-    (`MemberwiseLU`).
+    (`jaxphal._linalg`).
     """
     y0, unravel = ravel_pytree(initial_state(params, options.energy))
 
@@ -150,9 +150,12 @@ def solve(
         return ravel_pytree(vector_field(t, unravel(y), args))[0]
 
     ts = jnp.linspace(0.0, options.t_end, options.n_save)
-    # The energy ledger (last in the flat state) is a pure quadrature that feeds nothing
+    # The flat state is in causal order (see `State`): the CNS evolves on its own, the
+    # plant follows it, and the energy ledger is a pure quadrature that feeds nothing
     # back, so only the physical states steer the step size.
-    n_phys = ravel_pytree(initial_state(params, energy=False))[0].size
+    rest = initial_state(params, energy=False)
+    n_cns = ravel_pytree((rest.virtual, rest.q_d))[0].size
+    n_phys = ravel_pytree(rest)[0].size
     controller = dfx.PIDController(
         rtol=options.rtol,
         atol=options.atol,
@@ -164,7 +167,7 @@ def solve(
         controller = dfx.ClipStepSizeController(controller, jump_ts=params.path.t_start[None])
     sol = dfx.diffeqsolve(
         dfx.ODETerm(field),
-        _solver(options, memberwise_lu),
+        _solver(options, memberwise_lu, blocks=(n_cns, n_phys)),
         t0=0.0,
         t1=options.t_end,
         dt0=None,

@@ -145,7 +145,7 @@ _COMPILED: dict = {}
 def _compiled(config: Config, leaves, keep: bool, devices: tuple, per_device: int):
     """({device: executable} for this process's devices, compile seconds): compiled ahead
     of time once per options, swept leaves, chunk size and parameter shapes, so new values
-    never recompile. Several CPU devices factorise member by member (`MemberwiseLU`)."""
+    never recompile. Several CPU devices factorise member by member (`jaxphal._linalg`)."""
     local = [d for d in devices if d.process_index == jax.process_index()]
     memberwise = len(devices) > 1 and devices[0].platform == "cpu"
     key = (config.options, leaves, keep, tuple(local), per_device, memberwise,

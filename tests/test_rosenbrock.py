@@ -111,3 +111,69 @@ def test_vmapped_sweep_rows_equal_single_solves():
         traj = jaxphal.solve(set_param(config.params, "controller.kp", kp), config.options)
         np.testing.assert_allclose(table["tracking_mse_mm2"][i],
                                    float(_metrics.tracking_mse_mm2(traj)), rtol=ROW_RTOL)
+
+
+# A block lower-triangular field: a' depends on a, b' on (a, b), q' (a quadrature) on
+# (a, b) only: what `Rodas4(blocks=...)` assumes.
+def _triangular(t, y, k):
+    a, b = y[:2], y[2:5]
+    da = jnp.stack([-k * a[0] ** 3 + a[1], jnp.sin(t) - a[1] * a[0]])
+    db = -k * b**3 + jnp.roll(b, 1) * a[0] + jnp.cos(3 * t) * a[1]
+    dq = jnp.stack([jnp.sum(a**2) * b[0], jnp.sum(b * a[1])])
+    return jnp.concatenate([da, db, dq])
+
+
+@pytest.mark.parametrize("memberwise", [False, True])
+def test_block_triangular_solve_matches_dense(memberwise):
+    """Factorising W block by block (with a quadrature tail) gives the dense LU's step to
+    rounding, vmapped over a batch as in a sweep."""
+    term = dfx.ODETerm(_triangular)
+    ks = jnp.linspace(1.0, 50.0, 5)
+    y0 = jnp.array([1.0, 0.5, -0.2, 0.3, 0.7, 0.0, 0.0])
+
+    def step(solver):
+        return jax.vmap(lambda k: jnp.stack(solver.step(term, 0.0, 0.3, y0, k, None, False)[:2])
+                        )(ks)
+
+    dense = np.asarray(step(Rodas4()))
+    blocked = np.asarray(step(Rodas4(blocks=(2, 5), memberwise_lu=memberwise)))
+    np.testing.assert_allclose(blocked, dense, rtol=1e-12, atol=1e-14)
+
+
+@pytest.mark.parametrize("blocks", [(0, 5), (5, 2), (2, 8)])
+def test_blocks_must_increase_within_the_state(blocks):
+    with pytest.raises(ValueError, match="blocks"):
+        Rodas4(blocks=blocks).init(NONLINEAR, 0.0, 1.0, jnp.ones(7), None)
+
+
+@pytest.mark.parametrize("case", ["flexion", "adduction", "circumduction"])
+def test_model_jacobian_is_block_lower_triangular(case):
+    """What `solve` tells Rodas4 (`State`'s causal order): the CNS (virtual body, drive
+    spring) ignores the plant, and nothing reads the energy ledger. Checked exactly at
+    states along a run and off it, with every parameter perturbed (zero ones made
+    nonzero), so no structural zero is an accident of the reference values."""
+    from jax.flatten_util import ravel_pytree
+
+    import jaxphal
+    from jaxphal._dynamics import initial_state, vector_field
+    from test_sweep import ROOT
+
+    config = jaxphal.load_config(ROOT / "configs" / f"{case}.toml", ["sim.t_end=2.0"])
+    rng = np.random.default_rng(1)
+    params = jax.tree_util.tree_map(
+        lambda x: x * rng.uniform(0.5, 2.0, np.shape(x)) + (x == 0) * rng.uniform(0.1, 1.0, np.shape(x))
+        if jnp.issubdtype(jnp.asarray(x).dtype, jnp.floating) else x, config.params)
+    rest = initial_state(params, energy=False)
+    n_cns = ravel_pytree((rest.virtual, rest.q_d))[0].size
+    n_phys = ravel_pytree(rest)[0].size
+    states = jaxphal.simulate(config).state
+    _, unravel = ravel_pytree(initial_state(params, energy=True))
+    for i in (5, 15):
+        y = ravel_pytree(jax.tree_util.tree_map(lambda x: x[i], states))[0]
+        y = y + 1e-3 * rng.normal(size=y.shape)
+        jac = np.asarray(jax.jacfwd(lambda z: ravel_pytree(
+            vector_field(0.1 * i, unravel(z), params))[0])(y))
+        assert jac.shape == (n_phys + 14, n_phys + 14)
+        assert np.any(jac[:n_cns, :n_cns]) and np.any(jac[n_cns:n_phys, :n_cns])
+        assert not np.any(jac[:n_cns, n_cns:]), "the CNS depends on the plant or ledger"
+        assert not np.any(jac[:, n_phys:]), "something depends on the energy ledger"

@@ -186,21 +186,27 @@ def test_sweep_cli_writes_results_summary_and_heatmap(tmp_path):
             "f_se_peak_1", "f_se_min_4"} <= set(header)
 
 
-def test_memberwise_lu_matches_lu():
-    """The member-by-member LU of multi-CPU-device sweeps solves like lineax's LU, bit for
-    bit, and the solutions satisfy A x = b."""
+@pytest.mark.parametrize("transpose", [False, True])
+def test_lu_matches_lineax(transpose):
+    """jaxphal's LU (permutation formed once) and its member-by-member variant for
+    multi-CPU-device sweeps solve like lineax's LU, bit for bit, for A x = b and
+    A^T x = b (the transposed solves of reverse mode), and A x = b holds."""
     import lineax as lx
 
-    from jaxphal._linalg import MemberwiseLU
+    from jaxphal._linalg import LU
 
     rng = np.random.default_rng(0)
     a = rng.normal(size=(5, 6, 6)) + 6 * np.eye(6)
     b = rng.normal(size=(5, 6))
 
     def solve_with(solver):
-        return jax.vmap(lambda a, b: lx.linear_solve(lx.MatrixLinearOperator(a), b,
-                                                     solver).value)(a, b)
+        def one(a, b):
+            op = lx.MatrixLinearOperator(a)
+            return lx.linear_solve(op.T if transpose else op, b, solver).value
+        return np.asarray(jax.vmap(one)(a, b))
 
-    x = np.asarray(solve_with(MemberwiseLU()))
-    np.testing.assert_array_equal(x, np.asarray(solve_with(lx.LU())))
-    np.testing.assert_allclose(np.einsum("nij,nj->ni", a, x), b, rtol=0, atol=1e-12)
+    x = solve_with(LU())
+    np.testing.assert_array_equal(x, solve_with(lx.LU()))
+    np.testing.assert_array_equal(solve_with(LU(memberwise=True)), x)
+    lhs = np.einsum("nji,nj->ni" if transpose else "nij,nj->ni", a, x)
+    np.testing.assert_allclose(lhs, b, rtol=0, atol=1e-12)
