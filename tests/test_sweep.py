@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import os
+import socket
 import subprocess
 import sys
 from pathlib import Path
@@ -101,32 +102,61 @@ def test_resume_after_interruption(config, table, tmp_path, monkeypatch):
         sweep(config, GRID, chunk=2, out=tmp_path)
 
 
-_FOUR_DEVICES = """
-import json, sys, numpy as np, jax, jaxphal
+_SUBPROCESS = """
+import json, os, sys, numpy as np, jax
+if "RANK" in os.environ:  # one of several processes, as on several hosts
+    jax.config.update("jax_cpu_collectives_implementation", "gloo")
+    jax.distributed.initialize(os.environ["COORDINATOR"], int(os.environ["NPROC"]),
+                               int(os.environ["RANK"]))
+import jaxphal
 from jaxphal._sweep import sweep
-assert len(jax.devices()) == 4, jax.devices()
+assert len(jax.devices()) == int(os.environ["NDEV"]), jax.devices()
 cfg = jaxphal.load_config(sys.argv[1], sys.argv[2:])
-grid = {"controller.kp": np.array([300.0, 3000.0]), "mtu.kse": np.array([1.6e5, 4e5])}
-t = sweep(cfg, grid, chunk=1).table
+t = sweep(cfg, %r, chunk=1).table
 print(json.dumps({k: [str(x) for x in v] if k == "status" else v.tolist() for k, v in t.items()}))
-"""
+""" % {k: v.tolist() for k, v in GRID.items()}
+
+
+def _tables(envs: list[dict]) -> list[dict]:
+    """The sweep table printed by `_SUBPROCESS` in each of len(envs) processes run at once."""
+    procs = [subprocess.Popen([sys.executable, "-c", _SUBPROCESS,
+                               str(ROOT / "configs" / "flexion_fast.toml"), *FAST],
+                              env=dict(os.environ, JAX_PLATFORMS="cpu", **e),
+                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+             for e in envs]
+    outs = [p.communicate(timeout=600) for p in procs]
+    for p, (_, err) in zip(procs, outs):
+        assert p.returncode == 0, err[-2000:]
+    return [json.loads(out.splitlines()[-1]) for out, _ in outs]
+
+
+def _assert_same_table(printed: dict, table: dict):
+    for name, col in table.items():
+        expected = [str(x) for x in col] if name == "status" else col.tolist()
+        assert printed[name] == expected, name
 
 
 @pytest.mark.slow  # ~2 min: four compiles in a subprocess
 def test_four_devices_equal_one(config):
     """Split over 4 (virtual CPU) devices, one member each, vs one device, one member
     per call: the same numbers, bit for bit."""
-    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4",
-               JAX_PLATFORMS="cpu")
-    run = subprocess.run([sys.executable, "-c", _FOUR_DEVICES,
-                          str(ROOT / "configs" / "flexion_fast.toml"), *FAST],
-                         env=env, capture_output=True, text=True, timeout=600)
-    assert run.returncode == 0, run.stderr[-2000:]
-    four = json.loads(run.stdout.splitlines()[-1])
+    (four,) = _tables([{"XLA_FLAGS": "--xla_force_host_platform_device_count=4", "NDEV": "4"}])
+    _assert_same_table(four, sweep(config, GRID, chunk=1).table)
+
+
+@pytest.mark.slow  # ~1 min: two processes compiling at once
+def test_two_processes_equal_one(config):
+    """Two processes joined by `jax.distributed.initialize` (the multi-host recipe, on
+    localhost with CPU collectives), one device each: both print the whole table, and it
+    equals the one-process table bit for bit."""
+    with socket.socket() as sock:
+        sock.bind(("localhost", 0))
+        port = sock.getsockname()[1]
+    common = {"COORDINATOR": f"localhost:{port}", "NPROC": "2", "NDEV": "2"}
+    tables = _tables([dict(common, RANK=str(rank)) for rank in range(2)])
     one = sweep(config, GRID, chunk=1).table
-    for name, col in one.items():
-        expected = [str(x) for x in col] if name == "status" else col.tolist()
-        assert four[name] == expected, name
+    for printed in tables:
+        _assert_same_table(printed, one)
 
 
 @pytest.mark.parametrize(
