@@ -145,9 +145,10 @@ _COMPILED: dict = {}
 def _compiled(config: Config, leaves, keep: bool, devices: tuple, per_device: int):
     """({device: executable} for this process's devices, compile seconds): compiled ahead
     of time once per options, swept leaves, chunk size and parameter shapes, so new values
-    never recompile. Several CPU devices factorise member by member (`jaxphal._linalg`)."""
+    never recompile. Several CPU devices in one process factorise member by member (they
+    share its thread pool, see `jaxphal._linalg`)."""
     local = [d for d in devices if d.process_index == jax.process_index()]
-    memberwise = len(devices) > 1 and devices[0].platform == "cpu"
+    memberwise = len(local) > 1 and devices[0].platform == "cpu"
     key = (config.options, leaves, keep, tuple(local), per_device, memberwise,
            jax.tree_util.tree_structure(config.params),
            tuple((x.shape, x.dtype) for x in jax.tree_util.tree_leaves(config.params)))
