@@ -124,7 +124,11 @@ def _tables(envs: list[dict]) -> list[dict]:
                               env=dict(os.environ, JAX_PLATFORMS="cpu", **e),
                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
              for e in envs]
-    outs = [p.communicate(timeout=600) for p in procs]
+    try:
+        outs = [p.communicate(timeout=600) for p in procs]
+    finally:  # a process waiting for a peer that failed would otherwise stay behind
+        for p in procs:
+            p.kill()
     for p, (_, err) in zip(procs, outs):
         assert p.returncode == 0, err[-2000:]
     return [json.loads(out.splitlines()[-1]) for out, _ in outs]
@@ -152,7 +156,7 @@ def test_two_processes_equal_one(config):
     with socket.socket() as sock:
         sock.bind(("localhost", 0))
         port = sock.getsockname()[1]
-    common = {"COORDINATOR": f"localhost:{port}", "NPROC": "2", "NDEV": "2"}
+    common = {"COORDINATOR": f"localhost:{port}", "NPROC": "2", "NDEV": "2", "XLA_FLAGS": ""}
     tables = _tables([dict(common, RANK=str(rank)) for rank in range(2)])
     one = sweep(config, GRID, chunk=1).table
     for printed in tables:
