@@ -86,6 +86,31 @@ class Trajectory(eqx.Module):
 ROOT_FINDERS = ("newton", "chord", "chord-step")
 
 
+def _finite_root(y, result):
+    """The root where the stage solve succeeded, else zeros (a zero stage increment).
+
+    A failed stage solve only makes diffrax reject the step, but optimistix still
+    differentiates its root by the implicit function theorem, and lineax raises inside
+    a gradient when that tangent solve meets a non-finite iterate. Zeros keep the
+    rejected step finite; successful roots pass through unchanged (bit for bit).
+    """
+    ok = (result == optx.RESULTS.successful) & jnp.all(
+        jnp.stack([jnp.all(jnp.isfinite(x)) for x in jax.tree.leaves(y)]))
+    return jax.tree.map(lambda x: jnp.where(ok, x, jnp.zeros_like(x)), y)
+
+
+class _Newton(optx.Newton):
+    def postprocess(self, fn, y, aux, args, options, state, tags, result):
+        y, aux, stats = super().postprocess(fn, y, aux, args, options, state, tags, result)
+        return _finite_root(y, result), aux, stats
+
+
+class _VeryChord(dfx.VeryChord):
+    def postprocess(self, fn, y, aux, args, options, state, tags, result):
+        y, aux, stats = super().postprocess(fn, y, aux, args, options, state, tags, result)
+        return _finite_root(y, result), aux, stats
+
+
 def _solver(options: Options, memberwise_lu: bool = False, blocks: tuple[int, ...] = ()):
     """The diffrax solver; implicit ones get the root finder `options.root_finder`:
 
@@ -112,8 +137,8 @@ def _solver(options: Options, memberwise_lu: bool = False, blocks: tuple[int, ..
     tol = (options.rtol, options.atol, optx.rms_norm)
     linear = {"linear_solver": LU(memberwise=memberwise_lu)}
     if options.root_finder == "newton":
-        return cls(root_finder=optx.Newton(*tol, **linear))
-    chord = dfx.VeryChord(*tol, kappa=0.5, **linear)
+        return cls(root_finder=_Newton(*tol, **linear))
+    chord = _VeryChord(*tol, kappa=0.5, **linear)
     if options.root_finder == "chord":
         per_stage = type(f"{cls.__name__}PerStage", (cls,),
                          {"calculate_jacobian": CalculateJacobian.every_stage})

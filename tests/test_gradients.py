@@ -1,20 +1,26 @@
 """Gradients through the adaptive implicit solve: AD against central finite differences,
 forward against reverse mode, tuning and sensitivities."""
 
+import functools
 import json
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+import optimistix as optx
 import pytest
 
 import jaxphal as jp
 from conftest import config_path
 from jaxphal._cli import main
 from jaxphal._grad import Objective, rollout, sensitivities, tune, value_and_grad
+from jaxphal._solve import _Newton, _VeryChord
 from jaxphal import _metrics
 
 GRAD_RTOL = 1e-3  # AD vs central FD, relative
+# AD at the default tolerances (rtol 1e-6) vs FD at tight ones: bounded by the solve's own
+# accuracy, 0.1-0.3% for flexion (README), not by AD.
+DEFAULT_TOL_GRAD_RTOL = 1e-2
 RESOLVABLE = 1e-2  # components smaller than this fraction of the gradient are below FD noise
 TIGHT = {"solver.rtol": 1e-10, "solver.atol": 1e-13, "solver.max_steps": 100_000,
          "solver.root_finder": "newton",  # chord can stall at this tolerance (see README)
@@ -32,10 +38,15 @@ def _log_gain_loss(case):
     return loss
 
 
-def _check_against_fd(case, points):
+@functools.cache
+def _tight_fns(case):
+    """The tight-tolerance loss of log(K_P, R_D) and its forward-mode gradient, jitted."""
     loss = _log_gain_loss(case)
-    f = jax.jit(lambda z: loss(z, "forward"))
-    g = jax.jit(jax.jacfwd(lambda z: loss(z, "forward")))
+    return jax.jit(lambda z: loss(z, "forward")), jax.jit(jax.jacfwd(lambda z: loss(z, "forward")))
+
+
+def _check_against_fd(case, points):
+    f, g = _tight_fns(case)
     h = 1e-3  # relative step in each gain
     for kp, rd in points:
         z = jnp.log(jnp.array([kp, rd]))
@@ -66,6 +77,49 @@ def test_gain_gradients_match_finite_differences_at_reference(case):
 ])
 def test_gain_gradients_match_finite_differences_across_gains(case, points):
     _check_against_fd(case, points)
+
+
+def _toy_root(finder, a):
+    """Root y of log1p(a y) + 4.5 a = 0 from y = 0, and the solve's result."""
+    fn = lambda y, a: jnp.log1p(a * y) + 4.5 * a
+    sol = optx.root_find(fn, finder(1e-8, 1e-8), jnp.array(0.0), a, throw=False, max_steps=64)
+    return sol.value, sol.result._value
+
+
+@pytest.mark.parametrize("finder", [_Newton, _VeryChord])
+def test_failed_stage_solve_has_finite_root_and_tangent(finder):
+    # For a = 1 the first iterate is y = -4.5, where log1p is NaN: the solve fails (in an
+    # RK stage diffrax then rejects the step), and the implicit-function tangent must
+    # stay finite: with NaN there lineax raises inside the gradient (upstream finders do).
+    fn = jax.jit(lambda a: jax.jvp(lambda a: _toy_root(finder, a), (a,), (jnp.ones(()),)))
+    (y, result), (dy, _) = fn(jnp.array(1.0))
+    assert result != optx.RESULTS.successful._value and y == 0.0 and np.isfinite(dy)
+
+
+def test_successful_stage_solve_is_unchanged():
+    a = 0.1
+    (y, result), (dy, _) = jax.jvp(lambda a: _toy_root(_Newton, a), (jnp.array(a),),
+                                   (jnp.ones(()),))
+    y_true = np.expm1(-4.5 * a) / a
+    dy_true = -(y_true + 4.5 * np.exp(-4.5 * a)) / a  # implicit function theorem
+    assert result == optx.RESULTS.successful._value
+    np.testing.assert_allclose([y, dy], [y_true, dy_true], rtol=1e-7)
+
+
+def test_gradient_survives_a_failed_stage_solve():
+    # At these gains (where a `tune --lr 0.2` run stopped) a stage solve of a rejected
+    # step diverges at the default tolerances, and both modes used to raise inside the
+    # tangent solve. The forward-mode gradient must be finite and agree with central
+    # differences of the tight-tolerance loss to within the default tolerances' accuracy.
+    kp, rd = 3758.146579122391, 35.03135080519894
+    cfg = jp.load_config(config_path("flexion"), {"controller.kp": kp, "controller.rd": rd})
+    _, grad, _, _ = value_and_grad(cfg, ["controller.kp"], Objective.parse("tracking_mse_mm2"),
+                                   "forward")
+    ad = kp * float(grad["controller.kp"])  # d loss / d log K_P
+    f, _ = _tight_fns("flexion")
+    z, e = jnp.log(jnp.array([kp, rd])), jnp.array([1e-3, 0.0])
+    fd = float((f(z + e) - f(z - e)) / 2e-3)
+    assert np.isfinite(ad) and ad == pytest.approx(fd, rel=DEFAULT_TOL_GRAD_RTOL)
 
 
 def test_forward_and_reverse_modes_agree():
