@@ -7,7 +7,7 @@ and f_t = df/dt(t0, y0),
     W k_i = f(t0 + c_i h, y0 + sum_j a_ij k_j) + sum_j (C_ij / h) k_j + d_i h f_t,
 
 i = 1..6, y1 = y0 + sum_j a_6j k_j + k6 and error estimate k6 (an embedded order-3
-solution). Order 4, L-stable, stiffly accurate; one Jacobian (J and f_t from one
+solution). Order 4, L-stable, stiffly accurate; one Jacobian (J and f_t from
 `jax.linearize`, applied to the unit vectors), one LU factorisation per step and no
 Newton iterations, so a vmapped step is a fixed sequence of array operations with no
 member waiting on another's iterations.
@@ -18,7 +18,7 @@ components; the Hermite cubic only uses values on the smooth solution.
 
 from __future__ import annotations
 
-from typing import ClassVar
+from typing import Callable, ClassVar
 
 import diffrax as dfx
 import equinox as eqx
@@ -66,6 +66,10 @@ class Rodas4(dfx.AbstractAdaptiveSolver):
     factorised block by block (m LUs, the quadrature block is I / (gamma h)) and the
     stages solved by forward substitution over the blocks: the same numbers as one LU up
     to rounding, at a fraction of the cost. The default () is one dense block.
+    `block_field(t, (y[:b_1], y[b_1:b_2], ..., y[b_m:]), args)`, if given, is the same
+    vector field taking the state as a tuple of its blocks: the Jacobian is then
+    linearised block by block with the other blocks held fixed, so each block's linear
+    map leaves out what does not depend on that block (a quarter cheaper for the model).
     `memberwise_lu=True` factorises one member at a time when vmapped (see
     `jaxphal._linalg`), for several CPU devices running at once.
     """
@@ -74,6 +78,7 @@ class Rodas4(dfx.AbstractAdaptiveSolver):
     interpolation_cls: ClassVar = dfx.ThirdOrderHermitePolynomialInterpolation
     memberwise_lu: bool = eqx.field(static=True, default=False)
     blocks: tuple[int, ...] = eqx.field(static=True, default=())
+    block_field: Callable | None = eqx.field(static=True, default=None)
 
     def order(self, terms):
         return 4
@@ -118,15 +123,33 @@ class Rodas4(dfx.AbstractAdaptiveSolver):
 
         return solve
 
+    def _jacobian(self, f, t0, y0, args):
+        """f(t0, y0), [df/dt | df/dy] without the quadrature's (zero) columns."""
+        t0 = jnp.asarray(t0, y0.dtype)[None]
+        if self.block_field is None:  # one linearisation in (t, y)
+            n_cols = (self.blocks or (y0.size,))[-1]
+            f0, lin = jax.linearize(lambda ty: f(ty[0], ty[1:]), jnp.concatenate([t0, y0]))
+            return f0, jax.vmap(lin, out_axes=1)(jnp.eye(n_cols + 1, y0.size + 1, dtype=y0.dtype))
+        bounds = (0, *self.blocks, y0.size)
+        parts = [y0[lo:hi] for lo, hi in zip(bounds, bounds[1:])]
+        values, columns = [], []
+        for i in range(len(self.blocks)):  # block i varies (block 0 with t), the rest fixed
+
+            def f_i(z, i=i):
+                t, z = (z[0], z[1:]) if i == 0 else (t0[0], z)
+                return self.block_field(t, (*parts[:i], z, *parts[i + 1:]), args)
+
+            z0 = jnp.concatenate([t0, parts[0]]) if i == 0 else parts[i]
+            value, lin = jax.linearize(f_i, z0)
+            values.append(value)
+            columns.append(jax.vmap(lin, out_axes=1)(jnp.eye(z0.size, dtype=y0.dtype)))
+        return values[0], jnp.concatenate(columns, axis=1)
+
     def step(self, terms, t0, t1, y0, args, solver_state, made_jump):
         del solver_state, made_jump
         h = t1 - t0
         f = lambda t, y: terms.vf(t, y, args)
-        # f, J and f_t from one linearisation in (t, y); the quadrature's columns are 0.
-        n_cols = (self.blocks or (y0.size,))[-1]
-        ty0 = jnp.concatenate([jnp.asarray(t0, y0.dtype)[None], y0])
-        f0, lin = jax.linearize(lambda ty: f(ty[0], ty[1:]), ty0)
-        jac_ty = jax.vmap(lin, out_axes=1)(jnp.eye(n_cols + 1, ty0.size, dtype=y0.dtype))
+        f0, jac_ty = self._jacobian(f, t0, y0, args)
         f_t, jac = jac_ty[:, 0], jac_ty[:, 1:]
         solve = self._linear_solver(jac, h)
         ks = []

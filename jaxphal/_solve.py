@@ -111,7 +111,8 @@ class _VeryChord(dfx.VeryChord):
         return _finite_root(y, result), aux, stats
 
 
-def _solver(options: Options, memberwise_lu: bool = False, blocks: tuple[int, ...] = ()):
+def _solver(options: Options, memberwise_lu: bool = False, blocks: tuple[int, ...] = (),
+            block_field=None):
     """The diffrax solver; implicit ones get the root finder `options.root_finder`:
 
     - "newton": full Newton, Jacobian at every iteration. Robust: with the Jacobian
@@ -131,7 +132,7 @@ def _solver(options: Options, memberwise_lu: bool = False, blocks: tuple[int, ..
             f"solver.name: unknown solver {options.solver!r}; expected one of {sorted(SOLVERS)}"
         ) from None
     if cls is Rodas4:
-        return Rodas4(memberwise_lu=memberwise_lu, blocks=blocks)
+        return Rodas4(memberwise_lu=memberwise_lu, blocks=blocks, block_field=block_field)
     if not issubclass(cls, dfx.AbstractImplicitSolver):
         return cls()
     tol = (options.rtol, options.atol, optx.rms_norm)
@@ -146,6 +147,23 @@ def _solver(options: Options, memberwise_lu: bool = False, blocks: tuple[int, ..
     if options.root_finder == "chord-step":
         return cls(root_finder=chord)
     raise ValueError(f"solver.root_finder: unknown {options.root_finder!r}; expected {ROOT_FINDERS}")
+
+
+def causal_blocks(state0: State):
+    """The flat state's causal blocks (see `State`) for Rodas4: their bounds (n_cns,
+    n_phys) (the CNS evolves on its own, the plant follows it, the energy ledger after
+    them feeds nothing back) and the vector field as a function of the blocks,
+    `block_field(t, (cns, plant, ledger), params)`, equal to the flat one."""
+    parts = ((state0.virtual, state0.q_d), (state0.real, state0.mtu), state0.ledger)
+    flat_parts, unravel_parts = zip(*(ravel_pytree(part) for part in parts))
+
+    @jax.jit
+    def block_field(t, ys, args):
+        (virtual, q_d), (real, mtu), ledger = (u(y) for u, y in zip(unravel_parts, ys))
+        return ravel_pytree(vector_field(t, State(virtual, q_d, real, mtu, ledger), args))[0]
+
+    n_cns = flat_parts[0].size
+    return (n_cns, n_cns + flat_parts[1].size), block_field
 
 
 def solve(
@@ -165,7 +183,8 @@ def solve(
     `memberwise_lu=True` makes a vmapped solve factorise one member at a time
     (`jaxphal._linalg`).
     """
-    y0, unravel = ravel_pytree(initial_state(params, options.energy))
+    state0 = initial_state(params, options.energy)
+    y0, unravel = ravel_pytree(state0)
 
     # Jitted so every solver stage, Jacobian and adjoint pass reuses one traced (and
     # linearised) field instead of retracing the model: halves the trace of a
@@ -174,25 +193,20 @@ def solve(
     def field(t, y, args):
         return ravel_pytree(vector_field(t, unravel(y), args))[0]
 
+    blocks, block_field = causal_blocks(state0)
     ts = jnp.linspace(0.0, options.t_end, options.n_save)
-    # The flat state is in causal order (see `State`): the CNS evolves on its own, the
-    # plant follows it, and the energy ledger is a pure quadrature that feeds nothing
-    # back, so only the physical states steer the step size.
-    rest = initial_state(params, energy=False)
-    n_cns = ravel_pytree((rest.virtual, rest.q_d))[0].size
-    n_phys = ravel_pytree(rest)[0].size
     controller = dfx.PIDController(
         rtol=options.rtol,
         atol=options.atol,
         pcoeff=options.pcoeff,
         icoeff=options.icoeff,
-        norm=lambda err: optx.rms_norm(err[:n_phys]),
+        norm=lambda err: optx.rms_norm(err[:blocks[-1]]),  # the ledger does not steer h
     )
     if params.path.kind == "circumduction":  # v_d jumps at t_start (eq. 27)
         controller = dfx.ClipStepSizeController(controller, jump_ts=params.path.t_start[None])
     sol = dfx.diffeqsolve(
         dfx.ODETerm(field),
-        _solver(options, memberwise_lu, blocks=(n_cns, n_phys)),
+        _solver(options, memberwise_lu, blocks=blocks, block_field=block_field),
         t0=0.0,
         t1=options.t_end,
         dt0=None,

@@ -123,10 +123,15 @@ def _triangular(t, y, k):
     return jnp.concatenate([da, db, dq])
 
 
+def _triangular_blocks(t, ys, k):
+    return _triangular(t, jnp.concatenate(ys), k)
+
+
 @pytest.mark.parametrize("memberwise", [False, True])
-def test_block_triangular_solve_matches_dense(memberwise):
-    """Factorising W block by block (with a quadrature tail) gives the dense LU's step to
-    rounding, vmapped over a batch as in a sweep."""
+@pytest.mark.parametrize("block_field", [None, _triangular_blocks])
+def test_block_triangular_solve_matches_dense(memberwise, block_field):
+    """Factorising W block by block (with a quadrature tail), and linearising the field
+    block by block, give the dense step to rounding, vmapped over a batch as in a sweep."""
     term = dfx.ODETerm(_triangular)
     ks = jnp.linspace(1.0, 50.0, 5)
     y0 = jnp.array([1.0, 0.5, -0.2, 0.3, 0.7, 0.0, 0.0])
@@ -136,7 +141,8 @@ def test_block_triangular_solve_matches_dense(memberwise):
                         )(ks)
 
     dense = np.asarray(step(Rodas4()))
-    blocked = np.asarray(step(Rodas4(blocks=(2, 5), memberwise_lu=memberwise)))
+    blocked = np.asarray(step(Rodas4(blocks=(2, 5), memberwise_lu=memberwise,
+                                     block_field=block_field)))
     np.testing.assert_allclose(blocked, dense, rtol=1e-12, atol=1e-14)
 
 
@@ -151,11 +157,13 @@ def test_model_jacobian_is_block_lower_triangular(case):
     """What `solve` tells Rodas4 (`State`'s causal order): the CNS (virtual body, drive
     spring) ignores the plant, and nothing reads the energy ledger. Checked exactly at
     states along a run and off it, with every parameter perturbed (zero ones made
-    nonzero), so no structural zero is an accident of the reference values."""
+    nonzero), so no structural zero is an accident of the reference values; and Rodas4's
+    block-by-block Jacobian of the field of the blocks equals the dense one."""
     from jax.flatten_util import ravel_pytree
 
     import jaxphal
     from jaxphal._dynamics import initial_state, vector_field
+    from jaxphal._solve import causal_blocks
     from test_sweep import ROOT
 
     config = jaxphal.load_config(ROOT / "configs" / f"{case}.toml", ["sim.t_end=2.0"])
@@ -167,7 +175,11 @@ def test_model_jacobian_is_block_lower_triangular(case):
     n_cns = ravel_pytree((rest.virtual, rest.q_d))[0].size
     n_phys = ravel_pytree(rest)[0].size
     states = jaxphal.simulate(config).state
-    _, unravel = ravel_pytree(initial_state(params, energy=True))
+    state0 = initial_state(params, energy=True)
+    _, unravel = ravel_pytree(state0)
+    blocks, block_field = causal_blocks(state0)
+    assert blocks == (n_cns, n_phys)
+    f = lambda t, z: ravel_pytree(vector_field(t, unravel(z), params))[0]
     for i in (5, 15):
         y = ravel_pytree(jax.tree_util.tree_map(lambda x: x[i], states))[0]
         y = y + 1e-3 * rng.normal(size=y.shape)
@@ -177,3 +189,9 @@ def test_model_jacobian_is_block_lower_triangular(case):
         assert np.any(jac[:n_cns, :n_cns]) and np.any(jac[n_cns:n_phys, :n_cns])
         assert not np.any(jac[:n_cns, n_cns:]), "the CNS depends on the plant or ledger"
         assert not np.any(jac[:, n_phys:]), "something depends on the energy ledger"
+        f0, jac_t = Rodas4(blocks=blocks)._jacobian(f, 0.1 * i, y, params)
+        f0_b, jac_t_b = Rodas4(blocks=blocks, block_field=block_field)._jacobian(
+            f, 0.1 * i, y, params)
+        np.testing.assert_allclose(jac_t_b[:, 1:], jac[:, :n_phys], rtol=1e-12, atol=1e-12 * np.abs(jac).max())
+        np.testing.assert_allclose(jac_t_b, jac_t, rtol=1e-12, atol=1e-12 * np.abs(jac).max())
+        np.testing.assert_allclose(f0_b, f0, rtol=1e-13, atol=1e-13 * np.abs(f0).max())
