@@ -166,12 +166,12 @@ def bench_sweep(args) -> dict:
                 "peak_rss_mb": first.summary["peak_memory_mb"],
                 "xla_temp_mb": getattr(mem, "temp_size_in_bytes", 0) / 2**20 if mem else None,
             }
-        loop_n = 8
+        loop_n = 32  # ~1-3 s a pass: shorter passes swing 2x with this VM's load
         kps = np.geomspace(kp / 3, kp * 3, loop_n)
         compiled = _solve_jit.lower(cfg.params, cfg.options, False).compile()
         params = [set_param(cfg.params, "controller.kp", k) for k in kps]
         jax.block_until_ready(compiled(params[0], cfg.options, False))
-        loop = best_of(lambda: [compiled(p, cfg.options, False) for p in params], 2)
+        loop = best_of(lambda: [compiled(p, cfg.options, False) for p in params], 3)
         rows[f"Python loop, {solver} ({loop_n})"] = {"sims_per_s": loop_n / loop, "warm_s": loop}
     if not args.skip_reference:
         for method, t in reference_times(args.config, base.options, 1).items():
