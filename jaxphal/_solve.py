@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import functools
+
 import diffrax as dfx
 from diffrax._solver.runge_kutta import CalculateJacobian  # pinned diffrax range
 import equinox as eqx
@@ -111,6 +113,23 @@ class _VeryChord(dfx.VeryChord):
         return _finite_root(y, result), aux, stats
 
 
+@functools.cache
+def _jitted_step(cls: type) -> type:
+    """`cls` whose `step` is one jitted call, so every trace of the solver loop (forward,
+    the checkpointed recomputation, their linearisations) reuses one traced step instead
+    of retracing the stages and root finds: same numbers; a reverse-mode gradient's
+    trace ~15% shorter."""
+    step = eqx.filter_jit(cls.step)
+    return type(cls.__name__, (cls,), {"step": lambda self, *args: step(self, *args)})
+
+
+@functools.cache
+def _per_stage(cls: type) -> type:
+    """`cls` computing the root finder's Jacobian at every stage (diffrax: once a step)."""
+    return type(f"{cls.__name__}PerStage", (cls,),
+                {"calculate_jacobian": CalculateJacobian.every_stage})
+
+
 def _solver(options: Options, memberwise_lu: bool = False, blocks: tuple[int, ...] = (),
             block_field=None):
     """The diffrax solver; implicit ones get the root finder `options.root_finder`:
@@ -132,20 +151,19 @@ def _solver(options: Options, memberwise_lu: bool = False, blocks: tuple[int, ..
             f"solver.name: unknown solver {options.solver!r}; expected one of {sorted(SOLVERS)}"
         ) from None
     if cls is Rodas4:
-        return Rodas4(memberwise_lu=memberwise_lu, blocks=blocks, block_field=block_field)
+        return _jitted_step(Rodas4)(memberwise_lu=memberwise_lu, blocks=blocks,
+                                    block_field=block_field)
     if not issubclass(cls, dfx.AbstractImplicitSolver):
-        return cls()
+        return _jitted_step(cls)()
     tol = (options.rtol, options.atol, optx.rms_norm)
     linear = {"linear_solver": LU(memberwise=memberwise_lu)}
     if options.root_finder == "newton":
-        return cls(root_finder=_Newton(*tol, **linear))
+        return _jitted_step(cls)(root_finder=_Newton(*tol, **linear))
     chord = _VeryChord(*tol, kappa=0.5, **linear)
     if options.root_finder == "chord":
-        per_stage = type(f"{cls.__name__}PerStage", (cls,),
-                         {"calculate_jacobian": CalculateJacobian.every_stage})
-        return per_stage(root_finder=chord)
+        return _jitted_step(_per_stage(cls))(root_finder=chord)
     if options.root_finder == "chord-step":
-        return cls(root_finder=chord)
+        return _jitted_step(cls)(root_finder=chord)
     raise ValueError(f"solver.root_finder: unknown {options.root_finder!r}; expected {ROOT_FINDERS}")
 
 
