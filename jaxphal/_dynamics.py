@@ -25,8 +25,10 @@ _TINY = 1e-30
 # elementwise kernel, while tiny dots and length-3 reductions run as separate, slow
 # kernels on CPU (most of all inside the batched Jacobians of vmapped solves).
 def dot3(a, b):
-    """a . b over the last axis (length 3)."""
-    return a[..., 0] * b[..., 0] + a[..., 1] * b[..., 1] + a[..., 2] * b[..., 2]
+    """a . b over the last axis (length 3): one product, then its three components (half
+    the traced ops of slicing both factors, which shortens every compile)."""
+    ab = a * b
+    return ab[..., 0] + ab[..., 1] + ab[..., 2]
 
 
 def cross3(a, b):
