@@ -200,15 +200,14 @@ def _tip_comparison(before, after, path) -> None:
 def cmd_sensitivity(args) -> int:
     from ._figures import sensitivity_bars
     from ._grad import SENSITIVITY_METRICS, sensitivities
-    from ._io import staged_dir, write_atomic
+    from ._io import csv_text, staged_dir, write_atomic
 
     config = load_config(args.config, args.set)
     rows, values = sensitivities(config)
     out = Path(args.out) if args.out else Path("out") / f"{Path(args.config).stem}_sensitivity"
     names = list(rows[0])
     with staged_dir(out) as tmp:
-        lines = [",".join(names)] + [",".join(str(r[n]) for n in names) for r in rows]
-        write_atomic(tmp / "sensitivity.csv", "\n".join(lines) + "\n")
+        write_atomic(tmp / "sensitivity.csv", csv_text(names, [[r[n] for n in names] for r in rows]))
         sensitivity_bars(rows, SENSITIVITY_METRICS, tmp / "sensitivity.png", values)
     if not args.quiet:
         for m in SENSITIVITY_METRICS:

@@ -238,7 +238,7 @@ def tune(
     from tqdm import tqdm
 
     from ._config import dumps
-    from ._io import write_atomic, write_json
+    from ._io import csv_text, write_atomic, write_json
 
     if steps < 1:
         raise ConfigError(f"--steps: must be >= 1, got {steps}")
@@ -286,13 +286,13 @@ def tune(
         if grad is None:
             rows.append([step, value, *(math.nan for _ in terms_names), *values_of(z),
                          math.nan])
-            write_atomic(out / "history.csv", _csv(header, rows))
+            write_atomic(out / "history.csv", csv_text(header, rows))
             stopped = f"step {step}: the solve failed inside the gradient ({failure})"
             break
         rows.append([step, value, *(float(terms[n]) for n in terms_names), *values_of(z),
                      float(np.linalg.norm(grad))])
         if not (math.isfinite(value) and np.isfinite(grad).all()):
-            write_atomic(out / "history.csv", _csv(header, rows))
+            write_atomic(out / "history.csv", csv_text(header, rows))
             stopped = (f"step {step}: non-finite {'loss' if not math.isfinite(value) else 'gradient'}"
                        " (the solve failed or diverged at these parameters)")
             break
@@ -302,7 +302,7 @@ def tune(
             write_atomic(out / "best.toml", dumps(tuned, header=(
                 f"Tuned by `jaxphal tune` from {source or 'a config'}: step {step}, "
                 f"objective {objective.label} = {value:.6g}")))
-        write_atomic(out / "history.csv", _csv(header, rows))
+        write_atomic(out / "history.csv", csv_text(header, rows))
         bar.set_postfix(loss=f"{value:.4g}")
         updates, state = opt.update(jnp.asarray(grad), state, z)
         z = optax.apply_updates(z, updates)
@@ -351,12 +351,6 @@ def _ensure_dir(out):
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     return out
-
-
-def _csv(header, rows) -> str:
-    lines = [",".join(header)]
-    lines += [",".join(repr(float(x)) if not isinstance(x, int) else str(x) for x in r) for r in rows]
-    return "\n".join(lines) + "\n"
 
 
 # ------------------------------------------------------------------ sensitivities

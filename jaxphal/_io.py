@@ -1,13 +1,17 @@
-"""Atomic file output: nothing half-written is ever left under its final name."""
+"""File output: atomic (nothing half-written is ever left under its final name), and CSV."""
 
 from __future__ import annotations
 
 import contextlib
+import csv
+import io
 import json
 import os
 import shutil
 import tempfile
 from pathlib import Path
+
+import numpy as np
 
 
 def _umask() -> int:
@@ -32,6 +36,17 @@ def write_atomic(path: str | os.PathLike, data: str | bytes) -> None:
         with contextlib.suppress(FileNotFoundError):
             os.unlink(tmp)
         raise
+
+
+def csv_text(header, rows) -> str:
+    """CSV text: fields holding commas quoted (e.g. the column `command.offsets[0,1]`),
+    integers and strings as they are, other numbers as `repr(float(x))` (round-trips)."""
+    cell = lambda x: x if isinstance(x, (int, str, np.integer)) else repr(float(x))
+    buf = io.StringIO()
+    writer = csv.writer(buf, lineterminator="\n")
+    writer.writerow(header)
+    writer.writerows([cell(x) for x in row] for row in rows)
+    return buf.getvalue()
 
 
 def write_json(path: str | os.PathLike, obj) -> None:

@@ -34,6 +34,7 @@ from jax.sharding import SingleDeviceSharding
 
 from . import _metrics
 from ._config import ConfigError, get_param, to_dict
+from ._io import csv_text
 from ._params import Config, Params
 from ._solve import solve, status_name
 
@@ -340,9 +341,4 @@ def _table(grid, values, rows) -> dict[str, np.ndarray]:
 
 def _results_csv(grid, values, rows) -> str:
     table = _table(grid, values, rows)
-    names = list(table)
-    lines = [",".join(names)]
-    for i in range(len(table["status"])):
-        lines.append(",".join(str(table[c][i]) if c in ("status", "steps")
-                              else repr(float(table[c][i])) for c in names))
-    return "\n".join(lines) + "\n"
+    return csv_text(list(table), zip(*table.values()))

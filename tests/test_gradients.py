@@ -1,6 +1,7 @@
 """Gradients through the adaptive implicit solve: AD against central finite differences,
 forward against reverse mode, tuning and sensitivities."""
 
+import csv
 import functools
 import json
 
@@ -161,6 +162,23 @@ def test_tuning_stops_on_non_finite_loss_and_keeps_best(tmp_path, capsys):
     assert history.shape[0] >= 2 and np.isfinite(history[0, 1])
     kept = jp.load_config(tmp_path / "best.toml")
     assert float(kept.params.controller.kp) == pytest.approx(50.0)
+
+
+def test_trajectory_tuning_writes_a_parseable_history(tmp_path):
+    """`--wrt command.offsets` tunes a (K, 3) leaf: its columns are named
+    command.offsets[k,j], so history.csv must quote them to stay one field each."""
+    code = main(["tune", str(config_path("flexion_fast")), "--wrt", "command.offsets",
+                 "--knots", "2", "--loss", "tip_mse_mm2=1,active_effort=1e-3", "--lr", "0.01",
+                 "--steps", "2", "--out", str(tmp_path), "-q"])
+    assert code == 0
+    with open(tmp_path / "history.csv", newline="") as f:
+        rows = list(csv.reader(f))
+    offsets = [f"command.offsets[{k},{j}]" for k in range(2) for j in range(3)]
+    assert [c for c in rows[0] if c.startswith("command.offsets")] == offsets
+    assert len(rows) == 3 and all(len(r) == len(rows[0]) for r in rows)
+    cols = [rows[0].index(c) for c in offsets]
+    assert all(float(rows[1][c]) == 0.0 for c in cols)  # --knots starts from zeros
+    assert all(abs(float(rows[2][c])) > 0.0 for c in cols)  # one Adam step moved each
 
 
 def test_grad_cli_prints_json(capsys):
