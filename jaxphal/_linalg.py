@@ -6,11 +6,21 @@ rebuilds the permutation from the pivots on every call instead: a sequential loo
 the rows, dozens of tiny kernels per solve, which took about a third of a vmapped Rodas4
 step (six solves per step).
 
-jaxlib's batched CPU LU spreads a batch over XLA's intra-op thread pool and blocks on
-it, which deadlocks once every pool thread runs a device's share (one thread per core,
-so two CPU devices on two cores already hang; so do two independent batched LUs in one
-program on one device, which XLA runs at once). The memberwise variants make the same
-LAPACK call per member, hence the same numbers, one member at a time.
+`batching` picks how a vmapped (swept) solve runs on the batch:
+
+- "vmap": JAX's own batching rules, differentiable in every mode. On CPU they call
+  LAPACK once per member (getrf, then trsv twice per solve), and at the model's sizes
+  (24 and 37) a trsv costs 1.5-3.5 us, mostly call overhead.
+- "cpu": the solves run as a loop over the columns, each step one multiply-add over the
+  whole batch (`_substitute`): ~3.5x faster per solve for a batch of 256. The LU stays
+  LAPACK's. Same numbers as "vmap" to rounding, not bit for bit. `custom_vmap` has no
+  reverse mode, so this is for sweeps, which never differentiate.
+- "cpu-memberwise": as "cpu", with the LU factorised one member at a time. jaxlib's
+  batched CPU LU spreads a batch over XLA's intra-op thread pool and blocks on it, which
+  deadlocks once every pool thread runs a device's share (one thread per core, so two
+  CPU devices on two cores already hang; so do two independent batched LUs in one
+  program on one device, which XLA runs at once). One member at a time makes the same
+  LAPACK call, hence the same numbers as "cpu".
 """
 
 from __future__ import annotations
@@ -22,23 +32,6 @@ import jax.numpy as jnp
 import lineax as lx
 from jax.custom_batching import custom_vmap
 from lineax._solver.misc import pack_structures, ravel_vector, unravel_solution  # pinned range
-
-
-def _one_at_a_time(fn):
-    """`fn` whose vmap rule loops over the batch (`lax.map`) instead of batching it."""
-
-    @custom_vmap
-    def mapped(*args):
-        return fn(*args)
-
-    @mapped.def_vmap
-    def rule(axis_size, in_batched, *args):
-        args = tuple(a if b else jnp.broadcast_to(a, (axis_size, *jnp.shape(a)))
-                     for a, b in zip(args, in_batched))
-        out = jax.lax.map(lambda xs: mapped(*xs), args)
-        return out, jax.tree_util.tree_map(lambda _: True, out)
-
-    return mapped
 
 
 def _factor(a):
@@ -60,40 +53,89 @@ def _solve(lu, perm, b, trans):
     return x[:, 0]
 
 
-_memberwise_factor = _one_at_a_time(_factor)
-_memberwise_solve = {
-    trans: _one_at_a_time(lambda lu, perm, b, trans=trans: _solve(lu, perm, b, trans))
-    for trans in (0, 1)
-}
+def _substitute(cols, perm, b):
+    """`_solve(lu, perm, b, 0)` for a batch on the last axis: cols[j] = lu[:, j] (n, n, B),
+    perm and b (n, B). A loop over the columns (forward, then back substitution), each
+    iteration one multiply-add over (n, B), vectorised across the batch."""
+    n = cols.shape[0]
+    rows = jnp.arange(n)[:, None]
+    column = lambda a, j: jax.lax.dynamic_index_in_dim(a, j, keepdims=False)  # noqa: E731
+
+    def lower(j, x):  # L has a unit diagonal
+        return x - jnp.where(rows > j, column(cols, j), 0.0) * column(x, j)
+
+    def upper(k, x):
+        j = n - 1 - k
+        c = column(cols, j)
+        xj = column(x, j) / column(c, j)
+        return jnp.where(rows == j, xj, x - jnp.where(rows < j, c, 0.0) * xj)
+
+    x = jax.lax.fori_loop(0, n - 1, lower, jnp.take_along_axis(b, perm, axis=0))
+    return jax.lax.fori_loop(0, n, upper, x)
 
 
-def lu_factor(a, memberwise: bool = False):
+def _broadcast(axis_size, in_batched, args):
+    return tuple(a if b else jnp.broadcast_to(a, (axis_size, *jnp.shape(a)))
+                 for a, b in zip(args, in_batched))
+
+
+@custom_vmap
+def _memberwise_factor(a):
+    return _factor(a)
+
+
+@_memberwise_factor.def_vmap
+def _memberwise_factor_rule(axis_size, in_batched, a):
+    (a,) = _broadcast(axis_size, in_batched, (a,))
+    return jax.lax.map(_memberwise_factor, a), (True, True)
+
+
+@custom_vmap
+def _vectorised_solve(lu, perm, b):
+    return _solve(lu, perm, b, 0)
+
+
+@_vectorised_solve.def_vmap
+def _vectorised_solve_rule(axis_size, in_batched, lu, perm, b):
+    lu, perm, b = _broadcast(axis_size, in_batched, (lu, perm, b))
+    # (B, n, n) -> (n, n, B) with cols[j] = lu[:, j]: XLA forms it once for every solve
+    # with these factors (common subexpressions).
+    return _substitute(jnp.transpose(lu, (2, 1, 0)), perm.T, b.T).T, True
+
+
+BATCHING = ("vmap", "cpu", "cpu-memberwise")
+
+
+def lu_factor(a, batching: str = "vmap"):
     """(lu, perm) of a square matrix: L and U packed as LAPACK's getrf, a[perm] = L U."""
-    return _memberwise_factor(a) if memberwise else _factor(a)
+    if batching not in BATCHING:
+        raise ValueError(f"batching: {batching!r} is not one of {BATCHING}")
+    return _memberwise_factor(a) if batching == "cpu-memberwise" else _factor(a)
 
 
-def lu_solve(factors, b, memberwise: bool = False, trans: int = 0):
+def lu_solve(factors, b, batching: str = "vmap", trans: int = 0):
     """Solve a x = b (a^T x = b for trans=1) from `lu_factor(a)`."""
     lu, perm = factors
-    return _memberwise_solve[trans](lu, perm, b) if memberwise else _solve(lu, perm, b, trans)
+    if batching != "vmap" and trans == 0:
+        return _vectorised_solve(lu, perm, b)
+    return _solve(lu, perm, b, trans)
 
 
 class LU(lx.LU):
-    """`lineax.LU` with the permutation formed once per factorisation (see the module
-    docstring); `memberwise=True` factorises and solves one member at a time when vmapped.
-    """
+    """`lineax.LU` with the permutation formed once per factorisation and a choice of
+    `batching` (see the module docstring)."""
 
-    memberwise: bool = eqx.field(static=True, default=False)
+    batching: str = eqx.field(static=True, default="vmap")
 
     def init(self, operator, options):
         del options
         if operator.in_size() != operator.out_size():
             raise ValueError("LU: the operator must be square")
-        factors = lu_factor(operator.as_matrix(), self.memberwise)
+        factors = lu_factor(operator.as_matrix(), self.batching)
         return factors, pack_structures(operator), eqxi.Static(False)
 
     def compute(self, state, vector, options):
         factors, structures, transpose = state
         b = ravel_vector(vector, structures)
-        x = lu_solve(factors, b, self.memberwise, 1 if transpose.value else 0)
+        x = lu_solve(factors, b, self.batching, 1 if transpose.value else 0)
         return unravel_solution(x, structures), lx.RESULTS.successful, {}

@@ -70,13 +70,14 @@ class Rodas4(dfx.AbstractAdaptiveSolver):
     vector field taking the state as a tuple of its blocks: the Jacobian is then
     linearised block by block with the other blocks held fixed, so each block's linear
     map leaves out what does not depend on that block (a quarter cheaper for the model).
-    `memberwise_lu=True` factorises one member at a time when vmapped (see
-    `jaxphal._linalg`), for several CPU devices running at once.
+    `batching` picks how a vmapped step factorises and solves (`jaxphal._linalg`):
+    "vmap" (JAX's rules), "cpu" (solves vectorised across the batch, for CPU sweeps) or
+    "cpu-memberwise" (also the LU one member at a time, for several CPU devices at once).
     """
 
     term_structure: ClassVar = dfx.ODETerm
     interpolation_cls: ClassVar = dfx.ThirdOrderHermitePolynomialInterpolation
-    memberwise_lu: bool = eqx.field(static=True, default=False)
+    batching: str = eqx.field(static=True, default="vmap")
     blocks: tuple[int, ...] = eqx.field(static=True, default=())
     block_field: Callable | None = eqx.field(static=True, default=None)
 
@@ -104,7 +105,7 @@ class Rodas4(dfx.AbstractAdaptiveSolver):
             w = jnp.eye(hi - lo, dtype=jac.dtype) / (_GAMMA * h) - jac[lo:hi, lo:hi]
             if factors:
                 w = _after(w, factors[-1][0][0, 0])
-            factors.append(lu_factor(w, self.memberwise_lu))
+            factors.append(lu_factor(w, self.batching))
 
         def solve(r):
             if len(factors) > 1:
@@ -114,7 +115,7 @@ class Rodas4(dfx.AbstractAdaptiveSolver):
                 ri = r[lo:hi]
                 if xs:  # + J[block, :lo] x[:lo], written out (no batched dot)
                     ri = ri + jnp.sum(jac[lo:hi, :lo] * jnp.concatenate(xs), axis=1)
-                xs.append(lu_solve(lu, ri, self.memberwise_lu))
+                xs.append(lu_solve(lu, ri, self.batching))
             x = jnp.concatenate(xs)
             if bounds[-1] < n:  # the quadrature: W = I / (gamma h) there
                 tail = r[bounds[-1]:] + jnp.sum(jac[bounds[-1]:] * x, axis=1)

@@ -130,7 +130,7 @@ def _per_stage(cls: type) -> type:
                 {"calculate_jacobian": CalculateJacobian.every_stage})
 
 
-def _solver(options: Options, memberwise_lu: bool = False, blocks: tuple[int, ...] = (),
+def _solver(options: Options, batching: str = "vmap", blocks: tuple[int, ...] = (),
             block_field=None):
     """The diffrax solver; implicit ones get the root finder `options.root_finder`:
 
@@ -151,12 +151,12 @@ def _solver(options: Options, memberwise_lu: bool = False, blocks: tuple[int, ..
             f"solver.name: unknown solver {options.solver!r}; expected one of {sorted(SOLVERS)}"
         ) from None
     if cls is Rodas4:
-        return _jitted_step(Rodas4)(memberwise_lu=memberwise_lu, blocks=blocks,
+        return _jitted_step(Rodas4)(batching=batching, blocks=blocks,
                                     block_field=block_field)
     if not issubclass(cls, dfx.AbstractImplicitSolver):
         return _jitted_step(cls)()
     tol = (options.rtol, options.atol, optx.rms_norm)
-    linear = {"linear_solver": LU(memberwise=memberwise_lu)}
+    linear = {"linear_solver": LU(batching=batching)}
     if options.root_finder == "newton":
         return _jitted_step(cls)(root_finder=_Newton(*tol, **linear))
     chord = _VeryChord(*tol, kappa=0.5, **linear)
@@ -191,15 +191,16 @@ def solve(
     throw: bool = True,
     adjoint: dfx.AbstractAdjoint | None = None,
     progress: bool = False,
-    memberwise_lu: bool = False,
+    batching: str = "vmap",
 ) -> Trajectory:
     """Integrate the model from rest over [0, t_end] and sample it every `save_dt`.
 
     Pure and jit-/vmap-/grad-compatible. With `throw=True` a failed solve raises at run
     time (`eqx.error_if`); with `throw=False` the failure is reported in
     `trajectory.stats.result` and the states after it are non-finite.
-    `memberwise_lu=True` makes a vmapped solve factorise one member at a time
-    (`jaxphal._linalg`).
+    `batching` picks how a vmapped solve runs its linear algebra (`jaxphal._linalg`):
+    "vmap" (default, differentiable), "cpu" (vectorised solves, for CPU sweeps) or
+    "cpu-memberwise" (several CPU devices at once).
     """
     state0 = initial_state(params, options.energy)
     y0, unravel = ravel_pytree(state0)
@@ -224,7 +225,7 @@ def solve(
         controller = dfx.ClipStepSizeController(controller, jump_ts=params.path.t_start[None])
     sol = dfx.diffeqsolve(
         dfx.ODETerm(field),
-        _solver(options, memberwise_lu, blocks=blocks, block_field=block_field),
+        _solver(options, batching, blocks=blocks, block_field=block_field),
         t0=0.0,
         t1=options.t_end,
         dt0=None,

@@ -129,12 +129,12 @@ def member_metrics(traj) -> dict:
 
 
 @functools.cache
-def _kernel(options, leaves, keep: bool, memberwise_lu: bool):
+def _kernel(options, leaves, keep: bool, batching: str):
     """jit(vmap(member)); cached, so a new grid or new values never retrace."""
 
     def one(params, values):
         traj = solve(_apply(params, leaves, values), options, throw=False,
-                     memberwise_lu=memberwise_lu)
+                     batching=batching)
         return member_metrics(traj), (traj if keep else None)
 
     return jax.jit(jax.vmap(one, in_axes=(None, 0)))
@@ -146,16 +146,18 @@ _COMPILED: dict = {}
 def _compiled(config: Config, leaves, keep: bool, devices: tuple, per_device: int):
     """({device: executable} for this process's devices, compile seconds): compiled ahead
     of time once per options, swept leaves, chunk size and parameter shapes, so new values
-    never recompile. Several CPU devices in one process factorise member by member (they
-    share its thread pool, see `jaxphal._linalg`)."""
+    never recompile. On CPU the stage solves are vectorised across the batch, and several
+    CPU devices in one process factorise member by member (they share its thread pool);
+    see `jaxphal._linalg`."""
     local = [d for d in devices if d.process_index == jax.process_index()]
-    memberwise = len(local) > 1 and devices[0].platform == "cpu"
-    key = (config.options, leaves, keep, tuple(local), per_device, memberwise,
+    batching = ("vmap" if devices[0].platform != "cpu" else
+                "cpu-memberwise" if len(local) > 1 else "cpu")
+    key = (config.options, leaves, keep, tuple(local), per_device, batching,
            jax.tree_util.tree_structure(config.params),
            tuple((x.shape, x.dtype) for x in jax.tree_util.tree_leaves(config.params)))
     if key in _COMPILED:
         return _COMPILED[key], 0.0
-    kernel = _kernel(config.options, leaves, keep, memberwise)
+    kernel = _kernel(config.options, leaves, keep, batching)
     t0 = time.perf_counter()
     exes = {}
     for d in local:

@@ -64,16 +64,20 @@ def test_non_finite_stage_rejects_the_step():
     assert np.all(np.isfinite(np.asarray(y1))) and np.all(np.isfinite(np.asarray(err)))
 
 
-def test_memberwise_lu_gives_identical_steps():
+def test_sweep_batching_gives_the_same_steps():
+    """A vmapped step with the sweeps' linear algebra ("cpu": solves vectorised across the
+    batch; "cpu-memberwise": also the LU one member at a time) equals JAX's batching to
+    rounding, and the two sweep variants equal each other bit for bit."""
     term = dfx.ODETerm(lambda t, y, k: -k * y**3 + jnp.sin(t) * y[::-1])
     ks = jnp.linspace(1.0, 50.0, 5)
 
-    def step(solver):
-        return jax.vmap(lambda k: solver.step(term, 0.0, 0.3, jnp.array([1.0, 0.5, -0.2]), k,
-                                              None, False)[:2])(ks)
+    def step(batching):
+        return np.asarray(jax.vmap(lambda k: jnp.stack(Rodas4(batching=batching).step(
+            term, 0.0, 0.3, jnp.array([1.0, 0.5, -0.2]), k, None, False)[:2]))(ks))
 
-    np.testing.assert_array_equal(np.asarray(step(Rodas4())),
-                                  np.asarray(step(Rodas4(memberwise_lu=True))))
+    cpu = step("cpu")
+    np.testing.assert_allclose(cpu, step("vmap"), rtol=1e-13, atol=1e-15)
+    np.testing.assert_array_equal(step("cpu-memberwise"), cpu)
 
 
 def test_state_must_be_flat():
@@ -127,9 +131,9 @@ def _triangular_blocks(t, ys, k):
     return _triangular(t, jnp.concatenate(ys), k)
 
 
-@pytest.mark.parametrize("memberwise", [False, True])
+@pytest.mark.parametrize("batching", ["vmap", "cpu", "cpu-memberwise"])
 @pytest.mark.parametrize("block_field", [None, _triangular_blocks])
-def test_block_triangular_solve_matches_dense(memberwise, block_field):
+def test_block_triangular_solve_matches_dense(batching, block_field):
     """Factorising W block by block (with a quadrature tail), and linearising the field
     block by block, give the dense step to rounding, vmapped over a batch as in a sweep."""
     term = dfx.ODETerm(_triangular)
@@ -141,7 +145,7 @@ def test_block_triangular_solve_matches_dense(memberwise, block_field):
                         )(ks)
 
     dense = np.asarray(step(Rodas4()))
-    blocked = np.asarray(step(Rodas4(blocks=(2, 5), memberwise_lu=memberwise,
+    blocked = np.asarray(step(Rodas4(blocks=(2, 5), batching=batching,
                                      block_field=block_field)))
     np.testing.assert_allclose(blocked, dense, rtol=1e-12, atol=1e-14)
 

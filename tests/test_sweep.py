@@ -222,16 +222,17 @@ def test_sweep_cli_writes_results_summary_and_heatmap(tmp_path):
 
 @pytest.mark.parametrize("transpose", [False, True])
 def test_lu_matches_lineax(transpose):
-    """jaxphal's LU (permutation formed once) and its member-by-member variant for
-    multi-CPU-device sweeps solve like lineax's LU, bit for bit, for A x = b and
-    A^T x = b (the transposed solves of reverse mode), and A x = b holds."""
+    """jaxphal's LU (permutation formed once) solves like lineax's LU, bit for bit, for
+    A x = b and A^T x = b (the transposed solves of reverse mode); the sweeps' variants
+    (solves vectorised across the batch, the LU also member by member) agree to rounding
+    and with each other bit for bit; and A x = b holds."""
     import lineax as lx
 
     from jaxphal._linalg import LU
 
     rng = np.random.default_rng(0)
-    a = rng.normal(size=(5, 6, 6)) + 6 * np.eye(6)
-    b = rng.normal(size=(5, 6))
+    a = rng.normal(size=(5, 9, 9))  # no diagonal dominance: the LU pivots
+    b = rng.normal(size=(5, 9))
 
     def solve_with(solver):
         def one(a, b):
@@ -241,6 +242,8 @@ def test_lu_matches_lineax(transpose):
 
     x = solve_with(LU())
     np.testing.assert_array_equal(x, solve_with(lx.LU()))
-    np.testing.assert_array_equal(solve_with(LU(memberwise=True)), x)
+    cpu = solve_with(LU(batching="cpu"))
+    np.testing.assert_allclose(cpu, x, rtol=1e-13, atol=1e-15)
+    np.testing.assert_array_equal(solve_with(LU(batching="cpu-memberwise")), cpu)
     lhs = np.einsum("nji,nj->ni" if transpose else "nij,nj->ni", a, x)
     np.testing.assert_allclose(lhs, b, rtol=0, atol=1e-12)
