@@ -9,12 +9,12 @@ step (six solves per step).
 `batching` picks how a vmapped (swept) solve runs on the batch:
 
 - "vmap": JAX's own batching rules, differentiable in every mode. On CPU they call
-  LAPACK once per member (getrf, then trsv twice per solve), and at the model's sizes
-  (24 and 37) a trsv costs 1.5-3.5 us, mostly call overhead.
-- "cpu": the solves run as a loop over the columns, each step one multiply-add over the
-  whole batch (`_substitute`): ~3.5x faster per solve for a batch of 256. The LU stays
-  LAPACK's. Same numbers as "vmap" to rounding, not bit for bit. `custom_vmap` has no
-  reverse mode, so this is for sweeps, which never differentiate.
+  LAPACK once per member (getrf, then two trsv per solve); at the model's sizes, 24 and
+  37, a solve costs 1.0 / 3.4 us a member, mostly call overhead.
+- "cpu": the solves run as a loop over the columns, each iteration one multiply-add over
+  the whole batch (`_substitute`): 0.75 / 1.4 us a member for a batch of 256. The LU
+  stays LAPACK's. Same numbers as "vmap" to rounding, not bit for bit. `custom_vmap` has
+  no reverse mode, so this is for sweeps, which never differentiate.
 - "cpu-memberwise": as "cpu", with the LU factorised one member at a time. jaxlib's
   batched CPU LU spreads a batch over XLA's intra-op thread pool and blocks on it, which
   deadlocks once every pool thread runs a device's share (one thread per core, so two

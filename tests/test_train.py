@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 
 import envs
+from envs import policies
 from train import _agent, ppo
 from train.evaluate import evaluate
 
@@ -49,6 +50,20 @@ def test_checkpoint_reloads(short_run):
     obs, _ = jax.vmap(env.reset, (0, None))(jax.random.split(jax.random.PRNGKey(0), 8), env.default_params)
     act = eqx.filter_jit(lambda m, o: jax.vmap(m.act)(o))
     assert np.array_equal(np.asarray(act(model, obs)), np.asarray(act(result["model"], obs)))
+
+
+def test_best_policy_is_kept(short_run):
+    """best.eqx holds the highest of the periodic scorings (mean action on fixed
+    episodes, seed + 1), and scoring it again gives that return."""
+    cfg, out, result = short_run
+    scored = [h["select_return"] for h in result["history"] if np.isfinite(h["select_return"])]
+    assert len(scored) == -(-cfg.iterations // cfg.select_every)  # every 25th and the last
+    model, meta = _agent.load(out / "best.eqx")
+    assert meta["select_return"] == max(scored)
+    env = envs.PhalangeTrack()
+    again = policies.rollout(env, _agent.as_policy(model), env.default_params,
+                             jax.random.PRNGKey(cfg.seed + 1), cfg.select_episodes)["return"]
+    np.testing.assert_allclose(float(np.mean(again)), max(scored), rtol=1e-9)
 
 
 def test_resume_continues(short_run, tmp_path):

@@ -12,6 +12,11 @@ at the end, each atomically; --resume continues from them with the same settings
 weights, optimiser state and iteration count are restored, the episodes restart),
 metrics.csv, learning_curve.png and eval.json (the agent next to the PD CNS, zero,
 random and pre-tension policies on fixed seeds).
+
+PPO's return has setbacks (an exploratory episode that terminates), so every
+`select_every` iterations the mean-action policy is scored on `select_episodes` fixed
+episodes (seed + 1, not the final evaluation's seed 0) and the best so far is kept in
+best.eqx/.json; the final evaluation scores that one.
 """
 
 from __future__ import annotations
@@ -30,6 +35,7 @@ import numpy as np
 import optax
 
 import envs
+from envs import policies
 from jaxphal._io import write_atomic, write_json
 
 from . import _agent
@@ -55,6 +61,8 @@ class PPOConfig:
     anneal_lr: bool = True  # linear decay of the learning rate to 0
     hidden: int = 128
     seed: int = 0
+    select_every: int = 25  # iterations between scorings for best.eqx (0: keep the last)
+    select_episodes: int = 16
 
     @property
     def iterations(self) -> int:
@@ -215,7 +223,9 @@ def parser() -> argparse.ArgumentParser:
 
 def train(cfg: PPOConfig, out: Path, *, resume=False, checkpoint_every=50, progress=True,
           eval_episodes=16) -> dict:
-    """Run PPO for `cfg`; returns the metrics history and the final model."""
+    """Run PPO for `cfg`; returns the metrics history, the final model and the best one
+    (`best`, the last when `select_every` is 0), and with `eval_episodes` the best's
+    evaluation (`eval`)."""
     from tqdm.auto import tqdm
 
     env, params, acfg, init, iteration = make(cfg)
@@ -223,7 +233,11 @@ def train(cfg: PPOConfig, out: Path, *, resume=False, checkpoint_every=50, progr
     k_init, key = jax.random.split(key)
     model, opt_state, carry = init(k_init)
     history, start = [], 0
-    ckpt = out / "checkpoint.eqx"
+    ckpt, best_path = out / "checkpoint.eqx", out / "best.eqx"
+    best, best_return = model, -float("inf")
+    select_key = jax.random.PRNGKey(cfg.seed + 1)
+    score = eqx.filter_jit(lambda m: jnp.mean(policies.rollout(
+        env, _agent.as_policy(m), params, select_key, cfg.select_episodes)["return"]))
     if resume:
         if not ckpt.exists():
             raise FileNotFoundError(f"{ckpt}: no checkpoint to resume from")
@@ -232,6 +246,9 @@ def train(cfg: PPOConfig, out: Path, *, resume=False, checkpoint_every=50, progr
             raise ValueError(f"{ckpt}: trained with different settings; resume with the same ones")
         opt_state = _agent.load_tree(out / "optimizer.eqx", opt_state)
         start, history = meta["iteration"], meta["history"]
+        if best_path.exists():
+            best, best_meta = _agent.load(best_path)
+            best_return = best_meta["select_return"]
     t0 = time.perf_counter()
     bar = tqdm(range(start, cfg.iterations), initial=start, total=cfg.iterations,
                disable=not progress, unit="it", desc=cfg.env)
@@ -248,6 +265,12 @@ def train(cfg: PPOConfig, out: Path, *, resume=False, checkpoint_every=50, progr
                "wall_s": time.perf_counter() - t0 + offset,
                "episode_return": s["return_sum"] / s["episodes"] if s["episodes"] else float("nan"),
                **{k: s[k] for k in ("episodes", "terminated", "tip_error_mm", "pg_loss", "vf_loss", "std")}}
+        row["select_return"] = float("nan")
+        if cfg.select_every and ((i + 1) % cfg.select_every == 0 or i + 1 == cfg.iterations):
+            row["select_return"] = float(score(model))
+            if row["select_return"] > best_return:
+                best, best_return = model, row["select_return"]
+                _agent.save(best_path, model, {**meta(i + 1), "select_return": best_return})
         history.append(row)
         bar.set_postfix(ret=f"{row['episode_return']:.2f}", err=f"{row['tip_error_mm']:.2f}mm")
         if (i + 1) % checkpoint_every == 0 or i + 1 == cfg.iterations:
@@ -257,10 +280,12 @@ def train(cfg: PPOConfig, out: Path, *, resume=False, checkpoint_every=50, progr
     _write_metrics(out, history)
     from .evaluate import evaluate, learning_curve, print_table
 
-    result = {"history": history, "model": model}
+    if not cfg.select_every:
+        best = model
+    result = {"history": history, "model": model, "best": best}
     baselines = {}
     if eval_episodes > 0:
-        rows = evaluate(env, params, {"ppo": _agent.as_policy(model)}, episodes=eval_episodes)
+        rows = evaluate(env, params, {"ppo": _agent.as_policy(best)}, episodes=eval_episodes)
         print_table(rows, f"{cfg.env}: {eval_episodes} episodes, seed 0")
         write_json(out / "eval.json", rows)
         result["eval"] = rows
@@ -300,7 +325,8 @@ def main(argv=None) -> int:
     except (FileNotFoundError, ValueError) as e:
         sys.stderr.write(f"python -m train.ppo: error: {e}\n")
         return 2
-    print(json.dumps({"out": str(out), "checkpoint": str(out / "checkpoint.eqx")}))
+    print(json.dumps({"out": str(out), "checkpoint": str(out / "checkpoint.eqx"),
+                      "best": str(out / "best.eqx")}))
     return 0
 
 
