@@ -5,8 +5,9 @@
 Each iteration steps `--num-envs` environments for `--rollout` control intervals
 inside one `lax.scan` (the functional env's auto-reset), computes GAE advantages
 (truncated episodes bootstrap from `info["final_observation"]`, terminated ones do
-not), and takes `--epochs` x `--minibatches` clipped-PPO steps (optax:
-clip_by_global_norm, then adam with a linearly decaying learning rate). Writes into
+not), and takes `--epochs` x `--minibatches` clipped-PPO steps (the actor's and the
+critic's gradients each clipped to `max_grad_norm`, then optax: clip_by_global_norm and
+adam with a linearly decaying learning rate). Writes into
 --out: checkpoint.eqx/.json and optimizer.eqx (every --checkpoint-every iterations and
 at the end, each atomically; --resume continues from them with the same settings: the
 weights, optimiser state and iteration count are restored, the episodes restart),
@@ -161,6 +162,9 @@ def make(cfg: PPOConfig, env=None, params=None):
                 b = {key_: v[idx] for key_, v in flat.items()}
                 (loss, (pg, vf)), grads = eqx.filter_value_and_grad(loss_fn, has_aux=True)(m, b)
                 grads = eqx.tree_at(lambda g: g.norm, grads, replace_fn=lambda n: jax.tree_util.tree_map(jnp.zeros_like, n))
+                grads = eqx.tree_at(lambda g: (g.actor, g.critic), grads,
+                                    (_clip(grads.actor, cfg.max_grad_norm),
+                                     _clip(grads.critic, cfg.max_grad_norm)))
                 updates, o = opt.update(grads, o, eqx.filter(m, eqx.is_inexact_array))
                 return (eqx.filter(eqx.apply_updates(m, updates), eqx.is_array), o), (pg, vf)
 
@@ -292,6 +296,16 @@ def train(cfg: PPOConfig, out: Path, *, resume=False, checkpoint_every=50, progr
         baselines = {k: v["return_mean"] for k, v in rows.items() if k != "ppo"}
     learning_curve(history, out / "learning_curve.png", title=f"PPO on {cfg.env}", baselines=baselines)
     return result
+
+
+def _clip(grads, max_norm: float):
+    """`grads` scaled to a global norm of at most `max_norm`. The actor and the critic are
+    clipped each on its own before the optimiser's global clip: with one norm the
+    critic's gradients (value errors of 1e3-1e4 after termination penalties) dominate,
+    and seed 0 collapsed on both tasks; with the separate clips Track seeds 0-2 and
+    Reach seed 0 learn (README)."""
+    norm = optax.global_norm(grads)
+    return jax.tree_util.tree_map(lambda g: g * jnp.minimum(1.0, max_norm / (norm + 1e-6)), grads)
 
 
 def optimiser(cfg: PPOConfig):
