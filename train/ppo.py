@@ -300,9 +300,9 @@ def train(cfg: PPOConfig, out: Path, *, resume=False, checkpoint_every=50, progr
 
 def _clip(grads, max_norm: float):
     """`grads` scaled to a global norm of at most `max_norm`. The actor and the critic are
-    clipped each on its own before the optimiser's global clip: with one norm the
-    critic's gradients (value errors of 1e3-1e4 after termination penalties) dominate,
-    and seed 0 collapsed on both tasks; with the separate clips Track seeds 0-2 and
+    clipped each on its own before the optimiser's global clip: with one norm, which the
+    critic's gradients (value errors of 1e3-1e4 after termination penalties) presumably
+    dominate, seed 0 collapsed on both tasks; with the separate clips Track seeds 0-2 and
     Reach seed 0 learn (README)."""
     norm = optax.global_norm(grads)
     return jax.tree_util.tree_map(lambda g: g * jnp.minimum(1.0, max_norm / (norm + 1e-6)), grads)
