@@ -78,6 +78,10 @@ def test_resume_continues(short_run, tmp_path):
                   progress=False, eval_episodes=0)
     res = ppo.train(cfg, tmp_path, resume=True, progress=False, eval_episodes=0)
     assert len(res["history"]) == cfg.iterations  # nothing left to run: same history back
+    # Without best.eqx the resumed run's best is its restored model, not a fresh one.
+    same = [np.array_equal(a, b) for a, b in zip(jax.tree_util.tree_leaves(res["best"]),
+                                                 jax.tree_util.tree_leaves(res["model"]))]
+    assert all(same)
 
 
 @pytest.mark.slow

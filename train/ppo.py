@@ -238,7 +238,7 @@ def train(cfg: PPOConfig, out: Path, *, resume=False, checkpoint_every=50, progr
     model, opt_state, carry = init(k_init)
     history, start = [], 0
     ckpt, best_path = out / "checkpoint.eqx", out / "best.eqx"
-    best, best_return = model, -float("inf")
+    best_return = -float("inf")
     select_key = jax.random.PRNGKey(cfg.seed + 1)
     score = eqx.filter_jit(lambda m: jnp.mean(policies.rollout(
         env, _agent.as_policy(m), params, select_key, cfg.select_episodes)["return"]))
@@ -250,9 +250,10 @@ def train(cfg: PPOConfig, out: Path, *, resume=False, checkpoint_every=50, progr
             raise ValueError(f"{ckpt}: trained with different settings; resume with the same ones")
         opt_state = _agent.load_tree(out / "optimizer.eqx", opt_state)
         start, history = meta["iteration"], meta["history"]
-        if best_path.exists():
-            best, best_meta = _agent.load(best_path)
-            best_return = best_meta["select_return"]
+    best = model  # until a scoring beats -inf (or best.eqx of the resumed run)
+    if resume and best_path.exists():
+        best, best_meta = _agent.load(best_path)
+        best_return = best_meta["select_return"]
     t0 = time.perf_counter()
     bar = tqdm(range(start, cfg.iterations), initial=start, total=cfg.iterations,
                disable=not progress, unit="it", desc=cfg.env)
