@@ -6,9 +6,10 @@ Sections (``--only``):
 - ``grad``: forward- and reverse-mode gradients of the 60 s flexion loss with respect to
   K_P and R_D, as multiples of one forward solve, with compile times (JAX's tracing and
   lowering, and XLA's compile, apart);
-- ``sweep``: warm vmapped sweeps of 64 and 256 members in sims/s, with the config's
-  solver and with Rodas4, next to a Python loop over `simulate` (each solver) and the
-  SciPy reference, with peak memory;
+- ``sweep``: warm vmapped sweeps of 64 and 256 members in sims/s on one device and on
+  all (`jaxphal bench` makes one CPU device per core), with the config's solver and
+  with Rodas4, next to a Python loop over `simulate` (each solver) and the SciPy
+  reference, with peak memory;
 - ``env``: env steps/s of one Gymnasium env, a 64-env vector env and 256 JAX-native envs
   stepped inside `lax.scan` (envs/bench.py).
 Timings are best-of-N wall clock on this machine.
@@ -136,9 +137,9 @@ def bench_grad(args) -> dict:
 
 
 def bench_sweep(args) -> dict:
-    """Warm sweeps of 64 and 256 members over K_P (one compiled chunk per size) and a
-    Python loop over `simulate`, with the config's solver and with Rodas4, next to the
-    SciPy reference, in sims/s."""
+    """Warm sweeps of 64 and 256 members over K_P (one compiled chunk per size) on one
+    device and on all of them, and a Python loop over `simulate` (on one device), with
+    the config's solver and with Rodas4, next to the SciPy reference, in sims/s."""
     import numpy as np
 
     from ._config import set_param
@@ -147,25 +148,30 @@ def bench_sweep(args) -> dict:
 
     base = load_config(args.config, ["sim.energy=false"])
     kp = float(base.params.controller.kp)
+    all_devices = tuple(jax.devices())
+    device_sets = dict.fromkeys((all_devices[:1], all_devices))
     rows = {}
     for solver in dict.fromkeys((base.options.solver, "rodas4")):
         cfg = load_config(args.config, ["sim.energy=false", f"solver.name={solver}"])
-        for n in (64, 256):
-            grid = {"controller.kp": np.geomspace(kp / 3, kp * 3, n)}
-            first = sweep(cfg, grid)
-            exes = _compiled(cfg, (("controller.kp", ()),), False, tuple(jax.devices()),
-                             first.summary["chunk_per_device"])[0]
-            mem = next(iter(exes.values())).memory_analysis()  # per device
-            warm = min(sweep(cfg, {"controller.kp": grid["controller.kp"] * (1 + 1e-6 * (r + 1))})
-                       .summary["wall_s"] for r in range(max(1, args.repeats // 2)))
-            steps = first.table["steps"]
-            rows[f"sweep {solver}, {n} members"] = {
-                "sims_per_s": n / warm, "warm_s": warm, "compile_s": first.summary["compile_s"],
-                "steps_min": int(steps.min()), "steps_max": int(steps.max()),
-                "failures": first.summary["failures"],
-                "peak_rss_mb": first.summary["peak_memory_mb"],
-                "xla_temp_mb": getattr(mem, "temp_size_in_bytes", 0) / 2**20 if mem else None,
-            }
+        for devices in device_sets:
+            for n in (64, 256):
+                grid = {"controller.kp": np.geomspace(kp / 3, kp * 3, n)}
+                first = sweep(cfg, grid, devices=devices)
+                exes = _compiled(cfg, (("controller.kp", ()),), False, devices,
+                                 first.summary["chunk_per_device"])[0]
+                mem = next(iter(exes.values())).memory_analysis()  # per device
+                warm = min(sweep(cfg, {"controller.kp": grid["controller.kp"] * (1 + 1e-6 * (r + 1))},
+                                 devices=devices).summary["wall_s"]
+                           for r in range(max(1, args.repeats // 2)))
+                steps = first.table["steps"]
+                rows[f"sweep {solver}, {len(devices)} dev, {n} members"] = {
+                    "sims_per_s": n / warm, "warm_s": warm, "devices": len(devices),
+                    "compile_s": first.summary["compile_s"],
+                    "steps_min": int(steps.min()), "steps_max": int(steps.max()),
+                    "failures": first.summary["failures"],
+                    "peak_rss_mb": first.summary["peak_memory_mb"],
+                    "xla_temp_mb": getattr(mem, "temp_size_in_bytes", 0) / 2**20 if mem else None,
+                }
         loop_n = 32  # ~1-3 s a pass: shorter passes swing 2x with this VM's load
         kps = np.geomspace(kp / 3, kp * 3, loop_n)
         compiled = _solve_jit.lower(cfg.params, cfg.options, False).compile()
@@ -177,21 +183,25 @@ def bench_sweep(args) -> dict:
         for method, t in reference_times(args.config, base.options, 1).items():
             rows[f"SciPy reference ({method})"] = {"sims_per_s": 1 / t, "warm_s": t}
     print(f"\n== sweep: K_P over [{kp / 3:g}, {kp * 3:g}] N/m, {args.config}, "
-          f"{len(jax.devices())} device(s)")
-    print(f"{'':34s} {'sims/s':>8s} {'wall [s]':>9s} {'compile [s]':>12s} {'steps':>11s} "
+          f"on 1 and {len(all_devices)} {all_devices[0].platform} device(s)")
+    print(f"{'':38s} {'sims/s':>8s} {'wall [s]':>9s} {'compile [s]':>12s} {'steps':>11s} "
           f"{'process peak RSS [MB]':>22s}")
     for label, r in rows.items():
         steps = f"{r['steps_min']}-{r['steps_max']}" if "steps_min" in r else "-"
         comp = f"{r['compile_s']:.1f}" if "compile_s" in r else "-"
         rss = f"{r['peak_rss_mb']:.0f}" if "peak_rss_mb" in r else "-"
-        print(f"{label:34s} {r['sims_per_s']:8.2f} {r['warm_s']:9.2f} {comp:>12s} {steps:>11s} "
+        print(f"{label:38s} {r['sims_per_s']:8.2f} {r['warm_s']:9.2f} {comp:>12s} {steps:>11s} "
               f"{rss:>22s}")
     for solver in dict.fromkeys((base.options.solver, "rodas4")):
-        best = max(r["sims_per_s"] for k, r in rows.items() if k.startswith(f"sweep {solver},"))
-        for label, r in rows.items():
-            if not label.startswith("sweep"):
-                r.setdefault("sweep_speedup", {})[solver] = best / r["sims_per_s"]
-                print(f"best {solver} sweep vs {label}: {best / r['sims_per_s']:.1f}x")
+        for devices in device_sets:
+            tag = f"sweep {solver}, {len(devices)} dev,"
+            best = max(r["sims_per_s"] for k, r in rows.items() if k.startswith(tag))
+            for label, r in rows.items():
+                if not label.startswith("sweep"):
+                    r.setdefault("sweep_speedup", {})[f"{solver}, {len(devices)} dev"] = \
+                        best / r["sims_per_s"]
+                    print(f"best {solver} sweep on {len(devices)} device(s) vs {label}: "
+                          f"{best / r['sims_per_s']:.1f}x")
     return rows
 
 

@@ -37,6 +37,28 @@ def _add_config_args(p: argparse.ArgumentParser) -> None:
     )
 
 
+def use_cpu_devices(n: int | None) -> None:
+    """Split JAX's CPU backend into `n` devices (before it starts), one per core for `n`
+    None unless JAX_NUM_CPU_DEVICES or XLA_FLAGS already set a count. A CPU device runs
+    a sweep's solver loops on one core, so a sweep splits over as many devices as there
+    are cores (`jaxphal._sweep`); GPUs are unaffected."""
+    import os
+
+    import jax
+
+    if n is None:
+        if "JAX_NUM_CPU_DEVICES" in os.environ or \
+                "host_platform_device_count" in os.environ.get("XLA_FLAGS", ""):
+            return
+        n = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+    if n < 1:
+        raise CLIError(f"--cpu-devices: must be >= 1, got {n}")
+    try:
+        jax.config.update("jax_num_cpu_devices", n)
+    except RuntimeError:  # only if something ran JAX before the command
+        raise CLIError("--cpu-devices: JAX's CPU backend has already started") from None
+
+
 def versions() -> dict[str, str]:
     out = {"python": sys.version.split()[0]}
     for pkg in ("jaxphal", "jax", "jaxlib", "diffrax", "equinox", "optax", "numpy"):
@@ -225,6 +247,8 @@ def cmd_sweep(args) -> int:
     from ._io import write_json
     from ._sweep import parse_grid, sweep
 
+    if args.cpu_devices is not None:
+        use_cpu_devices(args.cpu_devices)
     config = load_config(args.config, args.set)
     grid = dict(parse_grid(g) for g in args.grid)
     if len(grid) != len(args.grid):
@@ -247,6 +271,7 @@ def cmd_sweep(args) -> int:
 
 
 def cmd_bench(args) -> int:
+    use_cpu_devices(args.cpu_devices)
     from ._bench import main as bench
 
     return bench(args)
@@ -337,6 +362,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--chunk", type=int, metavar="N",
                    help="members per device per compiled call (default: all at once); "
                    "bounds memory and sets the resume granularity")
+    p.add_argument("--cpu-devices", type=int, metavar="N",
+                   help="split the CPU into N JAX devices, e.g. one per core (default: "
+                   "JAX's, one, or JAX_NUM_CPU_DEVICES); each compiles the sweep once")
     p.add_argument("--resume", action="store_true", help="continue an interrupted sweep in DIR")
     p.add_argument("--out", required=True, metavar="DIR", help="output directory")
     p.add_argument("--no-figures", action="store_true")
@@ -353,6 +381,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--skip-reference", action="store_true", help="do not run the SciPy reference")
     p.add_argument("--only", metavar="SECTIONS", help="comma-separated sections (default: all)")
     p.add_argument("--json", metavar="FILE", help="also write the numbers as JSON")
+    p.add_argument("--cpu-devices", type=int, metavar="N",
+                   help="JAX CPU devices (default: one per core); the sweep section times "
+                   "one device and all of them")
     p.set_defaults(func=cmd_bench)
     return parser
 

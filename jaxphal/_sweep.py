@@ -3,7 +3,7 @@
 Members are evaluated in chunks. Every device gets the same number of members of each
 chunk and runs them as one jit-compiled, vmapped call, compiled for that device; the
 devices run at once, each its own solver loop (one CPU device by default, N under
-`JAX_NUM_CPU_DEVICES=N`, every GPU, and every host after
+`JAX_NUM_CPU_DEVICES=N` or `jaxphal sweep --cpu-devices N`, every GPU, and every host after
 `jax.distributed.initialize()`, each process feeding its own devices and the metrics
 all-gathered). A member's numbers do not depend on how many devices share the work.
 Why not one SPMD program over a sharded batch: every iteration of the solver's

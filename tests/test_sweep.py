@@ -190,6 +190,7 @@ def test_bad_grid_specs(spec, message):
         (["--grid", "controller.kp=1,2", "--grid", "controller.kp=3"], "twice"),
         (["--grid", "controller.kp=1,2", "--grid", "controller.rd=3", "--zip"], "same number"),
         (["--grid", "controller.kp=1,2", "--chunk", "0"], "--chunk: must be >= 1"),
+        (["--grid", "controller.kp=1,2", "--cpu-devices", "0"], "--cpu-devices: must be >= 1"),
     ],
 )
 def test_sweep_cli_errors_are_one_line(args, message, tmp_path):
@@ -202,22 +203,30 @@ def test_sweep_cli_errors_are_one_line(args, message, tmp_path):
     assert not (tmp_path / "o").exists()
 
 
-def test_sweep_cli_writes_results_summary_and_heatmap(tmp_path):
+def test_sweep_cli_writes_results_summary_and_heatmap(table, tmp_path):
+    """The CLI on two CPU devices (`--cpu-devices 2`, LU member by member) writes the
+    1-device table (same members per device and call), bit for bit, and its files."""
     out = tmp_path / "s"
     run = subprocess.run(
         [sys.executable, "-m", "jaxphal", "sweep", str(ROOT / "configs" / "flexion_fast.toml"),
-         *sum((["--set", s] for s in FAST), []), "--grid", "controller.kp=300:3000:2:log",
-         "--grid", "mtu.kse=1.6e5,4e5", "--chunk", "2", "--out", str(out), "-q"],
-        capture_output=True, text=True, timeout=600)
+         *sum((["--set", s] for s in FAST), []), "--grid", "controller.kp=300,3000",
+         "--grid", "mtu.kse=1.6e5,4e5", "--chunk", "2", "--cpu-devices", "2",
+         "--out", str(out), "-q"],
+        env=dict(os.environ, JAX_PLATFORMS="cpu"), capture_output=True, text=True, timeout=600)
     assert run.returncode == 0, run.stderr[-2000:]
     summary = json.loads((out / "summary.json").read_text())
-    assert summary["members"] == 4 and summary["failures"] == 0
+    assert summary["members"] == 4 and summary["failures"] == 0 and len(summary["devices"]) == 2
     assert summary["sims_per_s"] > 0 and summary["peak_memory_mb"] > 0
     assert summary["figures"] == ["sweep_heatmap.png"] and (out / "sweep_heatmap.png").exists()
-    header = (out / "results.csv").read_text().splitlines()[0].split(",")
+    lines = (out / "results.csv").read_text().splitlines()
+    header = lines[0].split(",")
     assert header[:2] == ["controller.kp", "mtu.kse"] and header[-1] == "status"
     assert {"tracking_mse_mm2", "tracking_rms_mm", "tip_max_mm", "effort", "steps",
             "f_se_peak_1", "f_se_min_4"} <= set(header)
+    for name, col in zip(header, zip(*(line.split(",") for line in lines[1:]))):
+        expected = table[name]
+        assert list(col) == ([str(x) for x in expected] if name in ("status", "steps")
+                             else [repr(float(x)) for x in expected]), name
 
 
 @pytest.mark.parametrize("transpose", [False, True])
