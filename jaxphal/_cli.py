@@ -38,10 +38,10 @@ def _add_config_args(p: argparse.ArgumentParser) -> None:
 
 
 def use_cpu_devices(n: int | None) -> None:
-    """Split JAX's CPU backend into `n` devices (before it starts), one per core for `n`
-    None unless JAX_NUM_CPU_DEVICES or XLA_FLAGS already set a count. A CPU device runs
-    a sweep's solver loops on one core, so a sweep splits over as many devices as there
-    are cores (`jaxphal._sweep`); GPUs are unaffected."""
+    """Give JAX's CPU backend `n` devices; only before JAX has started. `n` None: one per
+    usable core, unless JAX_NUM_CPU_DEVICES or XLA_FLAGS already set a count. A CPU
+    device runs a sweep's solver loops on one core, so a sweep over N devices uses N
+    cores (`jaxphal._sweep`); GPUs are unaffected."""
     import os
 
     import jax
