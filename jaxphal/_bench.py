@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import dataclasses
 import importlib.util
+import itertools
 import sys
 import time
 from pathlib import Path
@@ -40,13 +41,20 @@ def _reference_module():
     return mod
 
 
-def best_of(fn, repeats: int) -> float:
-    times = []
+def best_of_each(fns: dict, repeats: int) -> dict:
+    """Best-of-`repeats` wall time [s] of each function, timed in rounds (one call of each
+    per round), so that drifts of this shared machine's speed hit all of them alike."""
+    best = dict.fromkeys(fns, float("inf"))
     for _ in range(repeats):
-        t0 = time.perf_counter()
-        jax.block_until_ready(fn())
-        times.append(time.perf_counter() - t0)
-    return min(times)
+        for key, fn in fns.items():
+            t0 = time.perf_counter()
+            jax.block_until_ready(fn())
+            best[key] = min(best[key], time.perf_counter() - t0)
+    return best
+
+
+def best_of(fn, repeats: int) -> float:
+    return best_of_each({None: fn}, repeats)[None]
 
 
 def reference_times(config_path, options, repeats: int) -> dict[str, float]:
@@ -96,7 +104,7 @@ def bench_simulate(args) -> dict:
 
 def bench_grad(args) -> dict:
     """Cost of d(tracking_mse_mm2)/d(K_P, R_D) in forward and reverse mode, as a
-    multiple of one forward solve of the same loss."""
+    multiple of one forward solve of the same loss (all three timed in rounds)."""
     import jax.numpy as jnp
 
     from . import _metrics
@@ -115,15 +123,18 @@ def bench_grad(args) -> dict:
         "forward-mode gradient (jacfwd)": jax.jit(jax.jacfwd(lambda th: loss(th, "forward"))),
         "reverse-mode gradient (grad)": jax.jit(jax.grad(lambda th: loss(th, "reverse"))),
     }
-    rows = {}
+    rows, compiled = {}, {}
     for label, fn in fns.items():
         t0 = time.perf_counter()
         lowered = fn.trace(theta).lower()
         t1 = time.perf_counter()
-        compiled = lowered.compile()
+        compiled[label] = lowered.compile()
         t2 = time.perf_counter()
-        rows[label] = {"warm_s": best_of(lambda: compiled(theta), args.repeats),
-                       "compile_s": t2 - t0, "jax_s": t1 - t0, "xla_compile_s": t2 - t1}
+        rows[label] = {"compile_s": t2 - t0, "jax_s": t1 - t0, "xla_compile_s": t2 - t1}
+    warm = best_of_each({label: lambda c=c: c(theta) for label, c in compiled.items()},
+                        args.repeats)
+    for label, t in warm.items():
+        rows[label]["warm_s"] = t
     base = rows["loss (forward solve)"]["warm_s"]
     print(f"\n== grad: d tracking_mse_mm2 / d (K_P, R_D), {args.config}, best of {args.repeats}")
     print(f"{'':34s} {'warm [s]':>10s} {'compile [s]':>12s} {'(JAX + XLA)':>14s} "
@@ -139,7 +150,8 @@ def bench_grad(args) -> dict:
 def bench_sweep(args) -> dict:
     """Warm sweeps of 64 and 256 members over K_P (one compiled chunk per size) on one
     device and on all of them, and a Python loop over `simulate` (on one device), with
-    the config's solver and with Rodas4, next to the SciPy reference, in sims/s."""
+    the config's solver and with Rodas4, next to the SciPy reference, in sims/s; each
+    solver's sweeps and loop are timed in rounds (`best_of_each`)."""
     import numpy as np
 
     from ._config import set_param
@@ -151,34 +163,39 @@ def bench_sweep(args) -> dict:
     all_devices = tuple(jax.devices())
     device_sets = dict.fromkeys((all_devices[:1], all_devices))
     rows = {}
+    bump = itertools.count(1)  # every warm sweep gets new values: they never recompile
     for solver in dict.fromkeys((base.options.solver, "rodas4")):
         cfg = load_config(args.config, ["sim.energy=false", f"solver.name={solver}"])
+        timed = {}  # label -> (members, call), timed in rounds below
         for devices in device_sets:
             for n in (64, 256):
-                grid = {"controller.kp": np.geomspace(kp / 3, kp * 3, n)}
-                first = sweep(cfg, grid, devices=devices)
+                kps = np.geomspace(kp / 3, kp * 3, n)
+                first = sweep(cfg, {"controller.kp": kps}, devices=devices)
                 exes = _compiled(cfg, (("controller.kp", ()),), False, devices,
                                  first.summary["chunk_per_device"])[0]
                 mem = next(iter(exes.values())).memory_analysis()  # per device
-                warm = min(sweep(cfg, {"controller.kp": grid["controller.kp"] * (1 + 1e-6 * (r + 1))},
-                                 devices=devices).summary["wall_s"]
-                           for r in range(max(1, args.repeats // 2)))
                 steps = first.table["steps"]
-                rows[f"sweep {solver}, {len(devices)} dev, {n} members"] = {
-                    "sims_per_s": n / warm, "warm_s": warm, "devices": len(devices),
-                    "compile_s": first.summary["compile_s"],
+                label = f"sweep {solver}, {len(devices)} dev, {n} members"
+                rows[label] = {
+                    "devices": len(devices), "compile_s": first.summary["compile_s"],
                     "steps_min": int(steps.min()), "steps_max": int(steps.max()),
                     "failures": first.summary["failures"],
                     "peak_rss_mb": first.summary["peak_memory_mb"],
                     "xla_temp_mb": getattr(mem, "temp_size_in_bytes", 0) / 2**20 if mem else None,
                 }
+                timed[label] = n, lambda kps=kps, devices=devices: sweep(
+                    cfg, {"controller.kp": kps * (1 + 1e-6 * next(bump))}, devices=devices).table
         loop_n = 32  # ~1-3 s a pass: shorter passes swing 2x with this VM's load
-        kps = np.geomspace(kp / 3, kp * 3, loop_n)
         compiled = _solve_jit.lower(cfg.params, cfg.options, False).compile()
-        params = [set_param(cfg.params, "controller.kp", k) for k in kps]
+        params = [set_param(cfg.params, "controller.kp", k)
+                  for k in np.geomspace(kp / 3, kp * 3, loop_n)]
         jax.block_until_ready(compiled(params[0], cfg.options, False))
-        loop = best_of(lambda: [compiled(p, cfg.options, False) for p in params], 3)
-        rows[f"Python loop, {solver} ({loop_n})"] = {"sims_per_s": loop_n / loop, "warm_s": loop}
+        label = f"Python loop, {solver} ({loop_n})"
+        rows[label] = {}
+        timed[label] = loop_n, lambda: [compiled(p, cfg.options, False) for p in params]
+        warm = best_of_each({k: call for k, (_, call) in timed.items()}, max(2, args.repeats // 2))
+        for label, (n, _) in timed.items():
+            rows[label].update(sims_per_s=n / warm[label], warm_s=warm[label])
     if not args.skip_reference:
         for method, t in reference_times(args.config, base.options, 1).items():
             rows[f"SciPy reference ({method})"] = {"sims_per_s": 1 / t, "warm_s": t}
