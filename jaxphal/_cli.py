@@ -39,14 +39,16 @@ def _add_config_args(p: argparse.ArgumentParser) -> None:
 
 def use_cpu_devices(n: int | None) -> None:
     """Give JAX's CPU backend `n` devices; only before JAX has started. `n` None: one per
-    usable core, unless JAX_NUM_CPU_DEVICES or XLA_FLAGS already set a count. A CPU
-    device runs a sweep's solver loops on one core, so a sweep over N devices uses N
-    cores (`jaxphal._sweep`); GPUs are unaffected."""
+    usable core, unless JAX_NUM_CPU_DEVICES or XLA_FLAGS already set a count or JAX has
+    started (then nothing changes). A CPU device runs a sweep's solver loop on one
+    thread, so a sweep over N devices runs N loops at once (`jaxphal._sweep`); GPUs are
+    unaffected."""
     import os
 
     import jax
 
-    if n is None:
+    requested = n is not None
+    if not requested:
         if "JAX_NUM_CPU_DEVICES" in os.environ or \
                 "host_platform_device_count" in os.environ.get("XLA_FLAGS", ""):
             return
@@ -55,8 +57,10 @@ def use_cpu_devices(n: int | None) -> None:
         raise CLIError(f"--cpu-devices: must be >= 1, got {n}")
     try:
         jax.config.update("jax_num_cpu_devices", n)
-    except RuntimeError:  # only if something ran JAX before the command
-        raise CLIError("--cpu-devices: JAX's CPU backend has already started") from None
+    except RuntimeError:  # JAX ran before the command, e.g. `main` called from Python
+        if requested and len(jax.devices("cpu")) != n:
+            raise CLIError(f"--cpu-devices: JAX's CPU backend has already started with "
+                           f"{len(jax.devices('cpu'))} device(s)") from None
 
 
 def versions() -> dict[str, str]:
@@ -271,6 +275,8 @@ def cmd_sweep(args) -> int:
 
 
 def cmd_bench(args) -> int:
+    if args.repeats < 1:
+        raise CLIError(f"--repeats: must be >= 1, got {args.repeats}")
     use_cpu_devices(args.cpu_devices)
     from ._bench import main as bench
 
@@ -364,7 +370,8 @@ def build_parser() -> argparse.ArgumentParser:
                    "bounds memory and sets the resume granularity")
     p.add_argument("--cpu-devices", type=int, metavar="N",
                    help="split the CPU into N JAX devices, e.g. one per core (default: "
-                   "JAX's, one, or JAX_NUM_CPU_DEVICES); each compiles the sweep once")
+                   "1 unless JAX_NUM_CPU_DEVICES or XLA_FLAGS set a count); each device "
+                   "compiles the sweep, in turn")
     p.add_argument("--resume", action="store_true", help="continue an interrupted sweep in DIR")
     p.add_argument("--out", required=True, metavar="DIR", help="output directory")
     p.add_argument("--no-figures", action="store_true")
@@ -382,7 +389,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--only", metavar="SECTIONS", help="comma-separated sections (default: all)")
     p.add_argument("--json", metavar="FILE", help="also write the numbers as JSON")
     p.add_argument("--cpu-devices", type=int, metavar="N",
-                   help="JAX CPU devices (default: one per core); the sweep section times "
+                   help="JAX CPU devices (default: one per usable core unless "
+                   "JAX_NUM_CPU_DEVICES or XLA_FLAGS set a count); the sweep section times "
                    "one device and all of them")
     p.set_defaults(func=cmd_bench)
     return parser

@@ -150,6 +150,18 @@ def test_help_and_no_traceback_in_a_real_process(tmp_path):
     assert r.returncode == 2 and r.stderr.strip() == "jaxphal: error: mtu.kse: must be > 0, got 0.0"
 
 
+@pytest.mark.parametrize("argv, key", [
+    (["bench", "--repeats", "0"], "--repeats: must be >= 1"),
+    (["bench", "--only", "sweeep", "--cpu-devices", "0"], "--cpu-devices: must be >= 1"),
+    # 1 device: this process's JAX may have started (with one) or not (then it gets one)
+    (["bench", "--only", "sweeep", "--cpu-devices", "1"], "--only: unknown section 'sweeep'"),
+])
+def test_bench_bad_options_get_one_line_errors(capsys, argv, key):
+    code, err = _run(capsys, *argv)
+    assert code == 2
+    _one_line_error(err, key)
+
+
 def test_config_round_trip(tmp_path):
     for case in ("flexion", "adduction", "circumduction"):
         cfg = jp.load_config(config_path(case))

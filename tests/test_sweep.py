@@ -223,6 +223,7 @@ def test_sweep_cli_writes_results_summary_and_heatmap(table, tmp_path):
     assert header[:2] == ["controller.kp", "mtu.kse"] and header[-1] == "status"
     assert {"tracking_mse_mm2", "tracking_rms_mm", "tip_max_mm", "effort", "steps",
             "f_se_peak_1", "f_se_min_4"} <= set(header)
+    assert header == list(table)
     for name, col in zip(header, zip(*(line.split(",") for line in lines[1:]))):
         expected = table[name]
         assert list(col) == ([str(x) for x in expected] if name in ("status", "steps")
