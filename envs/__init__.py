@@ -1,14 +1,16 @@
-"""Learning environments: an agent replaces the paper's virtual CNS (see README).
+"""Learning environments: an agent replaces the paper's virtual CNS.
 
-Importing this package registers the Gymnasium ids ``jaxphal/PhalangeTrack-v0`` and
+`import jaxphal` registers the Gymnasium ids ``jaxphal/PhalangeTrack-v0`` and
 ``jaxphal/PhalangeReach-v0`` (``gymnasium.make`` and, with
 ``vectorization_mode="vector_entry_point"``, ``gymnasium.make_vec``). The JAX-native
 envs are `PhalangeTrack` and `PhalangeReach` (gymnax API).
 """
 
-import gymnasium
+if __name__ != "jaxphal.envs":  # the checkout's envs/ is installed as jaxphal.envs
+    raise ImportError(f"import jaxphal.envs, not {__name__} (one copy of every module)")
 
-import jaxphal  # noqa: F401  (turns on float64)
+
+import jaxphal
 
 from ._env import ENVS, OBS_SIZE, REASONS, EnvParams, EnvState, PhalangeEnv, PhalangeReach, PhalangeTrack, settle
 from ._gym import PhalangeGymEnv, PhalangeVectorEnv, reset_key
@@ -20,13 +22,4 @@ __all__ = [
     "settle",
 ]
 
-IDS = {name: f"jaxphal/{name}-v0" for name in ENVS}
-for _name, _id in IDS.items():
-    if _id not in gymnasium.registry:
-        gymnasium.register(
-            id=_id,
-            entry_point="envs._gym:PhalangeGymEnv",
-            vector_entry_point="envs._gym:PhalangeVectorEnv",
-            kwargs={"task": _name},
-            disable_env_checker=False,
-        )
+IDS = {task: env_id for env_id, task in jaxphal.GYM_IDS.items()}

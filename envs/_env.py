@@ -20,7 +20,6 @@ from __future__ import annotations
 import dataclasses
 import functools
 import math
-from pathlib import Path as _FsPath
 
 import equinox as eqx
 import jax
@@ -33,7 +32,6 @@ from jaxphal._params import Params
 from . import _physics as phys
 from . import _tasks as tasks
 
-CONFIGS = _FsPath(__file__).resolve().parent.parent / "configs"
 # Termination reasons, info["termination_reason"] (0: none).
 REASONS = ("none", "non_finite", "tendon_force", "tendon_slack", "tendon_length", "joint")
 PREVIEW = (0.05, 0.1, 0.2)  # look-ahead of the desired tip in the observation [s]
@@ -79,7 +77,7 @@ class EnvState(eqx.Module):
 
 @functools.cache
 def _default_physics(config: str) -> Params:
-    return jaxphal.load_config(CONFIGS / config).params
+    return jaxphal.load_config(config).params
 
 
 @eqx.filter_jit
@@ -106,7 +104,7 @@ class PhalangeEnv:
     """
 
     n_sub: int = 2
-    config: str = "circumduction.toml"  # physics: joint free about X0 and Z0
+    config: str = "circumduction"  # physics (a shipped case): joint free about X0 and Z0
 
     name = "PhalangeEnv"
     default_horizon = 6.0
@@ -123,7 +121,7 @@ class PhalangeEnv:
         return _default_params(self)
 
     def make_params(self, physics: Params | None = None, **overrides) -> EnvParams:
-        """EnvParams for `physics` (default: configs/<config>), settled once."""
+        """EnvParams for `physics` (default: the shipped case `config`), settled once."""
         physics = _default_physics(self.config) if physics is None else physics
         f = lambda x: jnp.asarray(x, dtype=jnp.float64)  # noqa: E731
         values = dict(

@@ -240,7 +240,7 @@ def main(args) -> int:
     for name in only:
         report[name] = SECTIONS[name](args)
     if args.json:
-        from ._io import write_json
+        from .files import write_json
 
         write_json(args.json, report)
     return 0

@@ -134,7 +134,7 @@ def cmd_simulate(args) -> int:
     import jax
 
     from . import _figures
-    from ._io import staged_dir, write_atomic, write_json
+    from .files import staged_dir, write_atomic, write_json
     from ._solve import _solve_jit, check
 
     config = load_config(args.config, args.set)
@@ -226,7 +226,7 @@ def _tip_comparison(before, after, path) -> None:
 def cmd_sensitivity(args) -> int:
     from ._figures import sensitivity_bars
     from ._grad import SENSITIVITY_METRICS, sensitivities
-    from ._io import csv_text, staged_dir, write_atomic
+    from .files import csv_text, staged_dir, write_atomic
 
     config = load_config(args.config, args.set)
     rows, values = sensitivities(config)
@@ -248,7 +248,7 @@ def cmd_sweep(args) -> int:
     import jax
 
     from ._figures import sweep_figures
-    from ._io import write_json
+    from .files import write_json
     from ._sweep import parse_grid, sweep
 
     if args.cpu_devices is not None:

@@ -9,8 +9,10 @@ from __future__ import annotations
 import dataclasses
 import math
 import os
+import pathlib
 import tomllib
 from collections.abc import Iterable, Mapping
+from importlib import resources
 from typing import Any
 
 import equinox as eqx
@@ -235,7 +237,25 @@ def apply_overrides(raw: dict, overrides: Mapping[str, Any] | Iterable[str] | No
     return raw
 
 
+def case_names() -> list[str]:
+    """Names of the shipped cases (package data `jaxphal/configs/*.toml`)."""
+    return sorted(p.name[:-5] for p in resources.files("jaxphal.configs").iterdir()
+                  if p.name.endswith(".toml"))
+
+
+def case_path(case: str | os.PathLike) -> pathlib.Path:
+    """The TOML file of `case`: a path to a file, or the name of a shipped case
+    (`case_names()`), e.g. "flexion". A path that exists wins over a case name."""
+    path = pathlib.Path(case)
+    if path.exists() or path.suffix == ".toml" or len(path.parts) > 1:
+        return path
+    if str(case) in case_names():
+        return pathlib.Path(str(resources.files("jaxphal.configs") / f"{case}.toml"))
+    raise ConfigError(f"{case}: no such config file or case; cases: {', '.join(case_names())}")
+
+
 def read_toml(path: str | os.PathLike) -> dict:
+    path = case_path(path)
     try:
         with open(path, "rb") as f:
             return tomllib.load(f)
@@ -288,9 +308,10 @@ def from_dict(raw: Mapping[str, Any]) -> Config:
 def load_config(
     path: str | os.PathLike, overrides: Mapping[str, Any] | Iterable[str] | None = None
 ) -> Config:
-    """Read a TOML config, apply 'section.key' overrides, validate, build a `Config`.
+    """Read a TOML config (a file or a shipped case's name, see `case_path`), apply
+    'section.key' overrides, validate, build a `Config`.
 
-    >>> cfg = load_config("configs/flexion.toml", {"controller.kp": 1e4})
+    >>> cfg = load_config("flexion", {"controller.kp": 1e4})
     """
     return from_dict(apply_overrides(read_toml(path), overrides))
 

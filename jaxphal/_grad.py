@@ -238,7 +238,7 @@ def tune(
     from tqdm import tqdm
 
     from ._config import dumps
-    from ._io import csv_text, write_atomic, write_json
+    from .files import csv_text, write_atomic, write_json
 
     if steps < 1:
         raise ConfigError(f"--steps: must be >= 1, got {steps}")

@@ -34,7 +34,7 @@ from jax.sharding import SingleDeviceSharding
 
 from . import _metrics
 from ._config import ConfigError, get_param, to_dict
-from ._io import csv_text
+from .files import csv_text
 from ._params import Config, Params
 from ._solve import solve, status_name
 
@@ -232,7 +232,7 @@ def sweep(
     """
     from tqdm import tqdm
 
-    from ._io import write_atomic, write_json
+    from .files import write_atomic, write_json
 
     grid = {p: np.asarray(v, dtype=float).ravel() for p, v in grid.items()}
     leaves = [_setter(config.params, p) for p in grid]

@@ -15,11 +15,11 @@ import numpy as np
 import pytest
 from gymnasium.utils.env_checker import check_env
 
-import envs
+from jaxphal import envs
 import jaxphal as jp
 from conftest import config_path
-from envs import _physics as phys
-from envs import policies
+from jaxphal.envs import _physics as phys
+from jaxphal.envs import policies
 
 # The PD CNS in the env (1 ms control, ROS2 plant) against jaxphal.simulate (Kvaerno5,
 # rtol 1e-6, continuous PD): the tip, over the whole time-compressed flexion. Measured

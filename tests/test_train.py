@@ -11,10 +11,10 @@ import jax
 import numpy as np
 import pytest
 
-import envs
-from envs import policies
-from train import _agent, ppo
-from train.evaluate import evaluate
+from jaxphal import envs
+from jaxphal.envs import policies
+from jaxphal.train import _agent, ppo
+from jaxphal.train.evaluate import evaluate
 
 ROOT = __import__("pathlib").Path(__file__).resolve().parent.parent
 

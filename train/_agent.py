@@ -12,7 +12,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float, PRNGKeyArray
 
-from jaxphal._io import write_atomic
+from jaxphal.files import write_atomic
 
 DTYPE = jnp.float32  # the networks run in float32 (the env in float64)
 

@@ -17,9 +17,9 @@ from pathlib import Path
 import jax
 import numpy as np
 
-import envs
-from envs import policies
-from jaxphal._io import write_atomic, write_json
+from jaxphal import envs
+from jaxphal.envs import policies
+from jaxphal.files import write_atomic, write_json
 
 
 def evaluate(env, params, agents: dict, episodes: int = 16, seed: int = 0,

@@ -35,9 +35,9 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-import envs
-from envs import policies
-from jaxphal._io import write_atomic, write_json
+from jaxphal import envs
+from jaxphal.envs import policies
+from jaxphal.files import write_atomic, write_json
 
 from . import _agent
 
