@@ -27,9 +27,8 @@ import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float, Int, PRNGKeyArray
 
 import jaxphal
-from jaxphal._params import Params
+from jaxphal import Params, plant as phys
 
-from . import _physics as phys
 from . import _tasks as tasks
 
 # Termination reasons, info["termination_reason"] (0: none).
@@ -83,15 +82,15 @@ def _default_physics(config: str) -> Params:
 @eqx.filter_jit
 def settle(physics: Params, f_pt, dt=0.01, seconds: float = 10.0, n_sub: int = 2) -> phys.Plant:
     """The pre-tension equilibrium: from rest with F_CF = F_PT on every MTU for
-    `seconds` (MODEL.md Sec. 8: the PE elements settle in ~6 s), with the env's own
+    `seconds` (docs/model.md Sec. 8: the PE elements settle in ~6 s), with the env's own
     integrator so it is a fixed point of the discrete dynamics. Run once per physics
     (the default params cache it), never per reset."""
     f = jnp.full(physics.n_mtu, f_pt)
 
     def body(y, _):
-        return phys.advance_plant(y, f, physics, dt, n_sub), None
+        return phys.advance(y, f, physics, dt, n_sub), None
 
-    y, _ = jax.lax.scan(body, phys.rest_plant(physics), None, length=int(round(seconds / dt)))
+    y, _ = jax.lax.scan(body, phys.rest(physics), None, length=int(round(seconds / dt)))
     return y
 
 
@@ -100,7 +99,7 @@ class PhalangeEnv:
     """Base class: the plant, observation, reward and termination shared by the tasks.
 
     Static settings (changing them recompiles): `n_sub`, ROS2 substeps per control
-    interval (the integrator of `envs._physics`).
+    interval (`jaxphal.plant.advance`).
     """
 
     n_sub: int = 2
@@ -173,7 +172,7 @@ class PhalangeEnv:
         """Advance one control interval with a = clip(action, 0, 1) held constant."""
         del key  # the dynamics are deterministic
         a = jnp.clip(jnp.asarray(action, jnp.float64), 0.0, 1.0)
-        plant = phys.advance_plant(state.plant, params.f_max * a, params.physics, params.dt, self.n_sub)
+        plant = phys.advance(state.plant, params.f_max * a, params.physics, params.dt, self.n_sub)
         # (A non-finite action gives a non-finite plant: terminated, "non_finite".)
         t = state.t + params.dt
         a = jnp.where(jnp.isfinite(a), a, 0.0)  # what the observation reports
@@ -215,7 +214,7 @@ class PhalangeEnv:
         tests = jnp.stack([
             ~finite,
             jnp.any(r.f_se > params.max_force),
-            jnp.any(safe.q_se < -params.max_slack),
+            jnp.any(safe.mtu.q_se < -params.max_slack),
             jnp.any((ratio < params.length_range[0]) | (ratio > params.length_range[1])),
             jnp.sqrt(jnp.sum(r.base**2)) > params.max_joint,
         ])

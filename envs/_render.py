@@ -8,7 +8,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from . import _physics as phys
+from jaxphal import plant as phys
+
 from . import _tasks as tasks
 
 

@@ -4,7 +4,7 @@ One `Task` PyTree describes an episode's motion; its integer `kind` is traced, s
 batch of environments can run different motions in one compiled step:
 
 - 0 flexion-extension and 1 adduction-abduction: the 7th-order rest-to-rest profile
-  of paper eq. 24 (jaxphal._paths), rising to `amplitude` about the axis that tilts the
+  of paper eq. 24 (`jaxphal.desired_angle`), rising to `amplitude` about the axis that tilts the
   tip toward `direction` (-X0 for flexion, -Z0 for adduction, as in the paper), holding
   for `dwell`, returning over `fall`;
 - 2 circumduction: the circle of paper eqs. 27-28 (radius `radius`, `rpm`) from
@@ -22,7 +22,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float, Int
 
-from jaxphal._params import Path
+from jaxphal import Path, Phalange, desired_angle, desired_tip
 
 FLEXION, ADDUCTION, CIRCUMDUCTION, REACH = 0, 1, 2, 3
 KIND_NAMES = ("flexion", "adduction", "circumduction", "reach")
@@ -57,9 +57,6 @@ def _tilt(angle, rate, direction, length):
 
 
 def _circle(task: Task, t, length, projected: bool):
-    from jaxphal._paths import desired_tip
-    from jaxphal._params import Phalange
-
     ph = Phalange(length, 0.0 * length, 0.0 * length)
     pos, vel = desired_tip(t, _path(task, "circumduction"), ph)
     if not projected:
@@ -73,8 +70,6 @@ def plan(task: Task, t, length, projected: bool = False):
     """The planned tip position [m] and velocity [m/s] at time t [s] (a reach follows
     the rest-to-rest move to its target). With `projected=False` the circumduction
     circle is the paper's (what the PD CNS drives its virtual tip along)."""
-    from jaxphal._paths import desired_angle
-
     angle, rate = desired_angle(t, _path(task, "flexion"))
     reach_angle, reach_rate = desired_angle(t, eqx.tree_at(
         lambda p: p.dwell, _path(task, "flexion"), jnp.inf))

@@ -9,27 +9,18 @@ Three ways of stepping PhalangeTrack with uniform random actions, best of
 
 from __future__ import annotations
 
-import time
-
 import gymnasium as gym
 import jax
 import jax.numpy as jnp
 import numpy as np
+
+from jaxphal.bench import best_of
 
 from . import IDS
 from ._env import PhalangeTrack
 
 TARGETS = {"gymnasium, 1 env": 200.0, "gymnasium vector, 64 envs": 5_000.0,
            "JAX-native, 256 envs in lax.scan": 10_000.0}
-
-
-def _best(fn, repeats):
-    out = []
-    for _ in range(max(1, repeats)):
-        t0 = time.perf_counter()
-        fn()
-        out.append(time.perf_counter() - t0)
-    return min(out)
 
 
 def bench_env(args) -> dict:
@@ -49,7 +40,7 @@ def bench_env(args) -> dict:
                 env.reset()
 
     env.step(acts[0])  # compile
-    rows["gymnasium, 1 env"] = {"steps": n1, "seconds": _best(single, repeats)}
+    rows["gymnasium, 1 env"] = {"steps": n1, "seconds": best_of(single, repeats)}
     env.close()
 
     venv = gym.make_vec(IDS["PhalangeTrack"], num_envs=64, vectorization_mode="vector_entry_point")
@@ -62,7 +53,7 @@ def bench_env(args) -> dict:
             venv.step(a)
 
     venv.step(vacts[0])
-    rows["gymnasium vector, 64 envs"] = {"steps": n2 * 64, "seconds": _best(vector, repeats)}
+    rows["gymnasium vector, 64 envs"] = {"steps": n2 * 64, "seconds": best_of(vector, repeats)}
     venv.close()
 
     fenv = PhalangeTrack()
@@ -85,7 +76,7 @@ def bench_env(args) -> dict:
     key = jax.random.PRNGKey(0)
     jax.block_until_ready(run(key))
     rows["JAX-native, 256 envs in lax.scan"] = {
-        "steps": n_envs * n3, "seconds": _best(lambda: jax.block_until_ready(run(key)), repeats)}
+        "steps": n_envs * n3, "seconds": best_of(lambda: jax.block_until_ready(run(key)), repeats)}
 
     print(f"\n== env: PhalangeTrack, random activations in [0.05, 0.15], dt = "
           f"{float(params.dt) * 1e3:g} ms, best of {repeats}")

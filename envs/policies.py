@@ -5,7 +5,7 @@ A policy is a pair of pure functions (gymnax/optax style):
     pstate = policy.init(params)
     action, pstate = policy.act(key, pstate, obs, env_state, params)
 
-`pd_cns(...)` is the paper's virtual CNS (MODEL.md Secs. 4 and 6): a virtual phalange,
+`pd_cns(...)` is the paper's virtual CNS (docs/model.md Secs. 4 and 6): a virtual phalange,
 identical to the real one, whose tip is driven along the planned path, and one PD
 muscle-tendon controller per MTU, F_CF,i = max(0, K_P eps_i + R_D eps_i' + F_PT) with
 eps_i = (real - virtual) tendon length (eq. 17; the integral of eps_i' from equal
@@ -22,7 +22,9 @@ from typing import Any, Callable, NamedTuple
 import jax
 import jax.numpy as jnp
 
-from . import _env, _physics as phys, _tasks as tasks
+from jaxphal import plant as phys
+
+from . import _env, _tasks as tasks
 
 
 class Policy(NamedTuple):
@@ -53,7 +55,7 @@ def pretension() -> Policy:
 
 
 class CNSState(NamedTuple):
-    virtual: phys.VirtualState
+    virtual: phys.VirtualPhalange
     t: jax.Array  # [s]
 
 

@@ -1,24 +1,26 @@
-"""Command line: `jaxphal simulate | bench | ...` (see `jaxphal --help`).
+"""Command line: `jaxphal simulate | grad | tune | ... | train | evaluate` (`jaxphal --help`).
 
-Bad input ends with one line on stderr, `jaxphal: error: ...`, and exit status 2;
-a failed solve with exit status 1. Outputs are staged and renamed into place, so a
-run that fails leaves no partial files.
+The application layer: the one module that drives the core, `jaxphal.envs` and
+`jaxphal.train` (each imported when its command runs). Bad input ends with one line on
+stderr, `jaxphal: error: ...`, and exit status 2; a failed solve with exit status 1.
+Outputs are staged and renamed into place, so a run that fails leaves no partial files,
+and a rerun removes what an earlier run wrote and this one did not.
+Compiled solves come from the cache (`jaxphal._cache`); commands run with
+``EQX_ON_ERROR=nan`` unless it is set, so their solves hold no host callbacks and can be
+cached (failures are reported through the solver's result code, never as silent NaNs).
 """
 
 from __future__ import annotations
 
 import argparse
-import io
+import os
 import sys
 import time
-from importlib import metadata
 from pathlib import Path
 
-import numpy as np
-
-from ._config import ConfigError, load_config
-
 EXIT_USAGE, EXIT_FAILED = 2, 1
+# What `simulate` writes into its output directory (stale ones are removed on a rerun).
+SIMULATE_OUTPUTS = ("trajectory.csv", "summary.json", "figures")
 
 
 class CLIError(Exception):
@@ -30,7 +32,8 @@ class CLIError(Exception):
 
 
 def _add_config_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("config", help="TOML config, e.g. configs/flexion.toml")
+    p.add_argument("config", metavar="CASE",
+                   help="a shipped case (`jaxphal cases`, e.g. flexion) or a TOML config file")
     p.add_argument(
         "--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
         help="override one config value (TOML syntax: 2e4, [1, 2, 3], \"kvaerno4\"); repeatable",
@@ -63,18 +66,10 @@ def use_cpu_devices(n: int | None) -> None:
                            f"{len(jax.devices('cpu'))} device(s)") from None
 
 
-def versions() -> dict[str, str]:
-    out = {"python": sys.version.split()[0]}
-    for pkg in ("jaxphal", "jax", "jaxlib", "diffrax", "equinox", "optax", "numpy"):
-        try:
-            out[pkg] = metadata.version(pkg)
-        except metadata.PackageNotFoundError:
-            out[pkg] = "not installed"
-    return out
+def trajectory_table(traj) -> tuple[list[str], list]:
+    """Column names and rows of `trajectory.csv` (SI units, one row per saved time)."""
+    import numpy as np
 
-
-def trajectory_table(traj) -> tuple[list[str], np.ndarray]:
-    """Column names and values of `trajectory.csv` (SI units, one row per saved time)."""
     n = traj.q_se.shape[1]
     cols: list[tuple[str, np.ndarray]] = [("t", traj.t)]
     for name in ("real_com", "virtual_com", "real_tip", "virtual_tip"):
@@ -89,15 +84,13 @@ def trajectory_table(traj) -> tuple[list[str], np.ndarray]:
     return [c[0] for c in cols], np.column_stack([np.asarray(c[1]) for c in cols])
 
 
-def _csv(names, values) -> str:
-    buf = io.StringIO()
-    np.savetxt(buf, values, delimiter=",", header=",".join(names), comments="", fmt="%.12g")
-    return buf.getvalue()
+def summary(traj, config, timings: dict) -> dict:
+    """`summary.json` of a simulated case: errors, forces, solver steps, timings [s]."""
+    import numpy as np
 
-
-def summary(traj, config, compile_s: float, run_s: float) -> dict:
     from . import _metrics as m
     from ._solve import status
+    from .files import versions
 
     f = lambda x: float(np.asarray(x))  # noqa: E731
     vec = lambda x: [float(v) for v in np.asarray(x)]  # noqa: E731
@@ -105,13 +98,13 @@ def summary(traj, config, compile_s: float, run_s: float) -> dict:
         "case": config.params.path.kind,
         "status": status(traj.stats.result),
         "tracking_rms_mm": f(m.tracking_rms_mm(traj)),
-        "tracking_max_mm": f(np.max(np.linalg.norm(np.asarray(traj.real_com - traj.virtual_com), axis=1)) * 1e3),
+        "tracking_max_mm": f(np.max(np.linalg.norm(traj.real_com - traj.virtual_com, axis=1)) * 1e3),
         "tip_rms_mm": f(m.tip_rms_mm(traj)),
         "tip_max_mm": f(m.tip_max_mm(traj)),
         "f_se_peak_n": vec(m.peak_force(traj)),
         "f_se_min_n": vec(m.min_force(traj)),
-        "f_cf_peak_n": vec(np.max(np.asarray(traj.f_cf), axis=0)),
-        "f_cf_min_n": vec(np.min(np.asarray(traj.f_cf)[1:], axis=0)),
+        "f_cf_peak_n": vec(np.max(traj.f_cf, axis=0)),
+        "f_cf_min_n": vec(np.min(traj.f_cf[1:], axis=0)),
         "slack_mtus": [i + 1 for i, v in enumerate(np.asarray(m.min_force(traj))) if v <= 0.0],
         "effort_n2": f(m.effort(traj)),
         "solver": {
@@ -120,45 +113,73 @@ def summary(traj, config, compile_s: float, run_s: float) -> dict:
             "accepted": int(traj.stats.num_accepted),
             "rejected": int(traj.stats.num_rejected),
         },
-        "compile_s": compile_s,
-        "run_s": run_s,
+        "compile_s": timings.get("trace", 0.0) + timings.get("compile", 0.0),
+        "run_s": timings["solve"],
+        "timings": timings,
         "versions": versions(),
     }
     if traj.energy is not None:
-        out["energy_residual_max_j"] = f(np.max(np.abs(np.asarray(traj.energy.residual))))
+        out["energy_residual_max_j"] = f(np.max(np.abs(traj.energy.residual)))
         out["energy_residual_relative"] = f(m.energy_residual(traj))
     return out
 
 
+def _say(args, text: str) -> None:
+    if not getattr(args, "quiet", False):
+        print(text, file=sys.stderr, flush=True)
+
+
+def cmd_cases(args) -> int:
+    from ._config import case_names, case_path
+
+    for name in case_names():
+        first = case_path(name).read_text().splitlines()[0].lstrip("# ").strip()
+        print(f"{name:15s} {first}")
+    return 0
+
+
 def cmd_simulate(args) -> int:
+    """Timings go to summary.json: import (the model's modules), trace and compile or
+    load (the compiled solve), solve, figures and gif [s]."""
+    t0 = time.perf_counter()
     import jax
+    import numpy as np
 
     from . import _figures
-    from .files import staged_dir, write_atomic, write_json
-    from ._solve import _solve_jit, check
+    from ._config import load_config
+    from ._solve import check, compiled_solve
+    from .files import csv_text, staged_dir, write_atomic, write_json
 
+    timings = {"import": time.perf_counter() - t0}
     config = load_config(args.config, args.set)
     out = Path(args.out) if args.out else Path("out") / Path(args.config).stem
-    progress = not args.quiet
+    exe = compiled_solve(config, timings)
+    if timings["source"] == "compiled":
+        _say(args, f"compiled the solve in {timings['trace'] + timings['compile']:.1f} s "
+             "(cached for the next run with these options)")
     t0 = time.perf_counter()
-    compiled = _solve_jit.lower(config.params, config.options, progress).compile()
-    compile_s = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    traj = jax.block_until_ready(compiled(config.params, config.options, progress))
-    run_s = time.perf_counter() - t0
+    traj = jax.block_until_ready(exe(config.params))
+    timings["solve"] = time.perf_counter() - t0
     check(traj)
-    info = summary(traj, config, compile_s, run_s)
-    with staged_dir(out) as tmp:
-        write_atomic(tmp / "trajectory.csv", _csv(*trajectory_table(traj)))
-        write_json(tmp / "summary.json", info)
+    traj = jax.tree_util.tree_map(np.asarray, traj)
+    with staged_dir(out, owned=SIMULATE_OUTPUTS) as tmp:
+        write_atomic(tmp / "trajectory.csv", csv_text(*trajectory_table(traj)))
+        kind = config.params.path.kind
         if not args.no_figures:
-            _figures.write_all(traj, tmp / "figures", config.params.path.kind, gif=not args.no_gif,
-                               progress=progress)
+            t0 = time.perf_counter()
+            _figures.write_all(traj, tmp / "figures", kind, gif=False, progress=not args.quiet)
+            timings["figures"] = time.perf_counter() - t0
+            if not args.no_gif:
+                t0 = time.perf_counter()
+                _figures.animation(traj, tmp / "figures" / "animation.gif")
+                timings["gif"] = time.perf_counter() - t0
+        info = summary(traj, config, timings)
+        write_json(tmp / "summary.json", info)
     if not args.quiet:
         print(
             f"{info['case']}: tracking RMS {info['tracking_rms_mm']:.3g} mm, tip RMS "
-            f"{info['tip_rms_mm']:.3g} mm, {info['solver']['steps']} steps, compile "
-            f"{compile_s:.1f} s, run {run_s:.2f} s -> {out}/"
+            f"{info['tip_rms_mm']:.3g} mm, {info['solver']['name']} {info['solver']['steps']} "
+            f"steps, solve {timings['solve']:.2f} s -> {out}/"
         )
     return 0
 
@@ -170,6 +191,9 @@ def _wrt(text: str) -> list[str]:
 def cmd_grad(args) -> int:
     import json
 
+    import numpy as np
+
+    from ._config import load_config
     from ._grad import Objective, value_and_grad
 
     config = load_config(args.config, args.set)
@@ -190,6 +214,7 @@ def cmd_tune(args) -> int:
     import equinox as eqx
     import jax.numpy as jnp
 
+    from ._config import load_config
     from ._grad import Objective, TuningStopped, tune
 
     config = load_config(args.config, args.set)
@@ -216,6 +241,8 @@ def cmd_tune(args) -> int:
 def _tip_comparison(before, after, path) -> None:
     import jax
 
+    import numpy as np
+
     from ._figures import tip_paths
     from ._solve import simulate
 
@@ -224,6 +251,7 @@ def _tip_comparison(before, after, path) -> None:
 
 
 def cmd_sensitivity(args) -> int:
+    from ._config import load_config
     from ._figures import sensitivity_bars
     from ._grad import SENSITIVITY_METRICS, sensitivities
     from .files import csv_text, staged_dir, write_atomic
@@ -232,7 +260,7 @@ def cmd_sensitivity(args) -> int:
     rows, values = sensitivities(config)
     out = Path(args.out) if args.out else Path("out") / f"{Path(args.config).stem}_sensitivity"
     names = list(rows[0])
-    with staged_dir(out) as tmp:
+    with staged_dir(out, owned=("sensitivity.csv", "sensitivity.png")) as tmp:
         write_atomic(tmp / "sensitivity.csv", csv_text(names, [[r[n] for n in names] for r in rows]))
         sensitivity_bars(rows, SENSITIVITY_METRICS, tmp / "sensitivity.png", values)
     if not args.quiet:
@@ -247,9 +275,10 @@ def cmd_sensitivity(args) -> int:
 def cmd_sweep(args) -> int:
     import jax
 
+    from ._config import load_config
     from ._figures import sweep_figures
-    from .files import write_json
     from ._sweep import parse_grid, sweep
+    from .files import versions, write_json
 
     if args.cpu_devices is not None:
         use_cpu_devices(args.cpu_devices)
@@ -278,19 +307,121 @@ def cmd_bench(args) -> int:
     if args.repeats < 1:
         raise CLIError(f"--repeats: must be >= 1, got {args.repeats}")
     use_cpu_devices(args.cpu_devices)
-    from ._bench import main as bench
+    from . import bench
+    from .envs.bench import bench_env
 
-    return bench(args)
+    return bench.main(args, {**bench.SECTIONS, "env": bench_env})
+
+
+def cmd_train(args) -> int:
+    import json
+
+    from .envs import ENVS
+    from .train import ppo
+
+    if args.env not in ENVS:
+        raise CLIError(f"--env: expected one of {', '.join(sorted(ENVS))}, got {args.env!r}")
+    cfg = ppo.PPOConfig(env=args.env, total_steps=args.steps, num_envs=args.num_envs,
+                        rollout=args.rollout, lr=args.lr, hidden=args.hidden, seed=args.seed)
+    if cfg.num_envs * cfg.rollout % cfg.minibatches:
+        raise CLIError(f"--num-envs x --rollout: must be divisible by {cfg.minibatches}, "
+                       f"got {cfg.num_envs} x {cfg.rollout}")
+    if args.eval_episodes < 0:
+        raise CLIError(f"--eval-episodes: must be >= 0, got {args.eval_episodes}")
+    out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        raise CLIError(f"--out: {out} exists and is not a directory")
+    try:
+        ppo.train(cfg, out, resume=args.resume, checkpoint_every=args.checkpoint_every,
+                  progress=not args.quiet, eval_episodes=args.eval_episodes)
+    except (FileNotFoundError, ValueError) as e:
+        raise CLIError(str(e)) from None
+    print(json.dumps({"out": str(out), "checkpoint": str(out / "checkpoint.eqx"),
+                      "best": str(out / "best.eqx")}))
+    return 0
+
+
+def cmd_evaluate(args) -> int:
+    from .envs import ENVS
+    from .files import write_json
+    from .train import _agent
+    from .train.evaluate import evaluate, learning_curve, print_table
+
+    if args.episodes <= 0:
+        raise CLIError(f"--episodes: must be > 0, got {args.episodes}")
+    agents, meta = {}, None
+    if args.checkpoint:
+        path = Path(args.checkpoint)
+        if not path.is_file() or not path.with_suffix(".json").is_file():
+            raise CLIError(f"--checkpoint: {path} (and {path.with_suffix('.json').name}) not found")
+        try:
+            model, meta = _agent.load(path)
+        except Exception as e:  # noqa: BLE001  (a corrupt or foreign file)
+            raise CLIError(f"--checkpoint: {path}: cannot load ({type(e).__name__}: {e})") from None
+        agents["ppo"] = _agent.as_policy(model)
+    name = args.env or (meta["ppo"]["env"] if meta else None)
+    if name is None:
+        raise CLIError("--env: required without --checkpoint")
+    if name not in ENVS:
+        raise CLIError(f"--env: expected one of {', '.join(sorted(ENVS))}, got {name!r}")
+    if args.curve and meta is None:
+        raise CLIError("--curve: needs --checkpoint")
+    env = ENVS[name]()
+    rows = evaluate(env, env.default_params, agents, episodes=args.episodes, seed=args.seed)
+    print_table(rows, f"{name}: {args.episodes} episodes, seed {args.seed}")
+    if args.json:
+        write_json(args.json, rows)
+    if args.curve:
+        learning_curve(meta["history"], args.curve, title=f"PPO on {name}",
+                       baselines={k: v["return_mean"] for k, v in rows.items() if k != "ppo"})
+    return 0
+
+
+def cmd_cache(args) -> int:
+    from . import _cache
+
+    directory = _cache.cache_dir()
+    if directory is None:
+        print("the disk cache is off (JAXPHAL_CACHE_DIR=off)")
+        return 0
+    if args.clear:
+        print(f"removed {_cache.clear()} compiled program(s) from {directory}")
+        return 0
+    entries = list(directory.glob("*.jaxexe")) if directory.exists() else []
+    size = sum(e.stat().st_size for e in entries) / 2**20
+    print(f"{directory}: {len(entries)} compiled program(s), {size:.0f} MB")
+    return 0
+
+
+def _positive(kind):
+    """argparse type: a number of `kind` that is > 0 (one-line error otherwise)."""
+    def parse(text):
+        try:
+            value = kind(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected {kind.__name__}, got {text!r}") from None
+        if not value > 0:
+            raise argparse.ArgumentTypeError(f"must be > 0, got {text}")
+        return value
+
+    return parse
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    from . import __version__
+
+    parser = _Parser(
         prog="jaxphal",
         description="Differentiable JAX simulator of a phalange moved by four Hill "
-        "muscle-tendon units (bond-graph model; see MODEL.md).",
+        "muscle-tendon units (bond-graph model; docs/model.md), its gradients, sweeps and "
+        "learning environments.",
     )
-    parser.add_argument("--version", action="version", version=f"jaxphal {versions()['jaxphal']}")
+    parser.add_argument("--version", action="version", version=f"jaxphal {__version__}")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    p = sub.add_parser("cases", help="list the shipped cases (usable by name as CASE)",
+                       description="List the shipped cases with their one-line descriptions.")
+    p.set_defaults(func=cmd_cases)
 
     p = sub.add_parser(
         "simulate", help="simulate one config; write trajectory.csv, summary.json, figures/",
@@ -299,9 +430,9 @@ def build_parser() -> argparse.ArgumentParser:
         "DIR/figures/*.png + animation.gif (the paper's Figs. 6-21 for the case).",
     )
     _add_config_args(p)
-    p.add_argument("--out", metavar="DIR", help="output directory (default: out/<config name>)")
+    p.add_argument("--out", metavar="DIR", help="output directory (default: out/<case name>)")
     p.add_argument("--no-figures", action="store_true", help="skip the figures")
-    p.add_argument("--no-gif", action="store_true", help="skip the animation (the slowest figure)")
+    p.add_argument("--no-gif", action="store_true", help="skip the animation")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bars or summary line")
     p.set_defaults(func=cmd_simulate)
 
@@ -380,28 +511,86 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser(
         "bench", help="time jaxphal against the SciPy reference, side by side",
-        description="Warm run time, compile time and step counts of the 60 s flexion case, "
-        "next to the test suite's NumPy/SciPy reference on the same machine, as ratios.",
+        description="Side by side in one run: start-up of `jaxphal simulate` (first and "
+        "repeat run), warm solve and compile of the 60 s flexion case next to the test "
+        "suite's NumPy/SciPy reference (source checkouts), gradients, sweeps and env "
+        "throughput, as ratios.",
     )
-    p.add_argument("--config", default="configs/flexion.toml", help="case to time")
+    p.add_argument("--config", default="flexion", metavar="CASE", help="case to time")
     p.add_argument("--repeats", type=int, default=5, help="warm runs to take the best of")
     p.add_argument("--skip-reference", action="store_true", help="do not run the SciPy reference")
-    p.add_argument("--only", metavar="SECTIONS", help="comma-separated sections (default: all)")
+    p.add_argument("--only", metavar="SECTIONS",
+                   help="comma-separated sections: startup, simulate, grad, sweep, env "
+                   "(default: all)")
     p.add_argument("--json", metavar="FILE", help="also write the numbers as JSON")
     p.add_argument("--cpu-devices", type=int, metavar="N",
                    help="JAX CPU devices (default: one per usable core unless "
                    "JAX_NUM_CPU_DEVICES or XLA_FLAGS set a count); the sweep section times "
                    "one device and all of them")
     p.set_defaults(func=cmd_bench)
+
+    p = sub.add_parser(
+        "train", help="train PPO on a learning environment (checkpoints, metrics, eval)",
+        description="PPO (equinox + optax) on a JAX-native env. DIR gets checkpoint.eqx/.json "
+        "and optimizer.eqx (every --checkpoint-every iterations, atomically; --resume "
+        "continues), best.eqx/.json (the best periodic scoring), metrics.csv, "
+        "learning_curve.png and eval.json. A new run (no --resume) first removes an earlier "
+        "run's files from DIR.",
+    )
+    p.add_argument("--env", default="PhalangeTrack", help="PhalangeTrack or PhalangeReach")
+    p.add_argument("--out", required=True, metavar="DIR", help="output directory, e.g. runs/track")
+    p.add_argument("--steps", type=_positive(int), default=3_000_000, help="total env steps")
+    p.add_argument("--num-envs", type=_positive(int), default=128)
+    p.add_argument("--rollout", type=_positive(int), default=32, help="steps per env per iteration")
+    p.add_argument("--lr", type=_positive(float), default=3e-4)
+    p.add_argument("--hidden", type=_positive(int), default=128)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--checkpoint-every", type=_positive(int), default=50, metavar="ITERS")
+    p.add_argument("--eval-episodes", type=int, default=16, help="0: skip the final evaluation")
+    p.add_argument("--resume", action="store_true", help="continue from DIR/checkpoint.eqx")
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=cmd_train)
+
+    p = sub.add_parser(
+        "evaluate", help="score a trained agent next to the baseline policies",
+        description="Run the agent (mean action), the paper's PD CNS, zero, random and "
+        "pre-tension policies on the same fixed episodes of the checkpoint's env; print the "
+        "table (return, tip error, fraction terminated).",
+    )
+    p.add_argument("--checkpoint", metavar="FILE",
+                   help="checkpoint.eqx or best.eqx from `jaxphal train` (omit: baselines only)")
+    p.add_argument("--env", help="env (default: the checkpoint's)")
+    p.add_argument("--episodes", type=int, default=16)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--json", metavar="FILE", help="write the table here")
+    p.add_argument("--curve", metavar="PNG", help="write the learning curve with the baselines")
+    p.set_defaults(func=cmd_evaluate)
+
+    p = sub.add_parser("cache", help="show or clear the cache of compiled solves",
+                       description="The cache directory ($JAXPHAL_CACHE_DIR, default "
+                       "~/.cache/jaxphal; JAXPHAL_CACHE_DIR=off disables it) and its size.")
+    p.add_argument("--clear", action="store_true", help="delete every cached program")
+    p.set_defaults(func=cmd_cache)
     return parser
 
 
+class _Parser(argparse.ArgumentParser):
+    """argparse with `jaxphal: error: ...` on one line and exit status 2."""
+
+    def error(self, message):
+        sys.stderr.write(f"jaxphal: error: {message}\n")
+        raise SystemExit(EXIT_USAGE)
+
+
 def main(argv: list[str] | None = None) -> int:
+    if "equinox" not in sys.modules:  # runtime checks as NaN + result codes: cacheable
+        os.environ.setdefault("EQX_ON_ERROR", "nan")
+    args = build_parser().parse_args(argv)
     from equinox import EquinoxRuntimeError
 
+    from ._config import ConfigError
     from ._solve import SimulationError
 
-    args = build_parser().parse_args(argv)
     try:
         return args.func(args)
     except (ConfigError, CLIError) as e:

@@ -1,6 +1,6 @@
 """The vector field: two rigid phalanges, the tip drive, the MTCs and the Hill MTUs.
 
-Equations and symbols follow MODEL.md Secs. 2-7 (paper eqs. 3-23). One function,
+Equations and symbols follow docs/model.md Secs. 2-7 (paper eqs. 3-23). One function,
 `evaluate`, computes the state derivative together with every derived quantity
 (forces, positions, energies), so the solver and the outputs share one implementation.
 """
@@ -64,22 +64,31 @@ def capped_exp_integral(x):
 
 
 class Body(eqx.Module):
-    """Rigid-body state (MODEL.md Sec. 2): 21 numbers."""
+    """Rigid-body state (docs/model.md Sec. 2): 21 numbers.
+
+    The angular momentum is held in body axes, l_b = R^T h (Euler's equations, see
+    `_body_rates`): there the joint's rotational damper is the constant diagonal
+    -R_r omega_b = -(R_r / I_b) l_b, the stiffest term of the model (R_r / I_yy ~ 1.5e8
+    1/s), so a Jacobian taken at the start of a step stays exact for it however far the
+    body turns within the step. With h in {0} that term rotates with R, and a fixed-step
+    W-method with a Jacobian frozen over a control interval (`jaxphal.plant`) blows up
+    at a few rad/s.
+    """
 
     p: Float[Array, "3"]  # linear momentum [kg m/s], {0}
-    h: Float[Array, "3"]  # angular momentum about C [kg m^2/s], {0}
+    l_b: Float[Array, "3"]  # angular momentum about C [kg m^2/s], body axes (h = R l_b)
     rot: Float[Array, "3 3"]  # R, body to {0}
     r_c: Float[Array, "3"]  # position of C [m], {0}
     theta: Float[Array, "3"]  # rotational-coupling displacement theta_b [rad], body axes
 
 
 class Muscles(eqx.Module):
-    """Per-MTU states (MODEL.md Secs. 6-7), each of shape (n_mtu,)."""
+    """Per-MTU states (docs/model.md Secs. 6-7), each of shape (n_mtu,)."""
 
     q_se: Float[Array, " n"]  # SE extension [m]
     q_pe: Float[Array, " n"]  # PE (and DE) extension [m]
     p_dm: Float[Array, " n"]  # momentum of the free-end point mass [kg m/s]
-    eps: Float[Array, " n"]  # MTC error epsilon [m]
+    eps: Float[Array, " n"] | None  # MTC error epsilon [m]; None in `jaxphal.plant`
 
 
 class Ledger(eqx.Module):
@@ -106,7 +115,7 @@ class State(eqx.Module):
 
 
 def initial_state(params: Params, energy: bool = True) -> State:
-    """Rest, upright, everything zero except R = I and r_C = C (MODEL.md Sec. 8)."""
+    """Rest, upright, everything zero except R = I and r_C = C (docs/model.md Sec. 8)."""
     n = params.n_mtu
     zeros3 = jnp.zeros(3)
 
@@ -135,8 +144,7 @@ class Kinematics(eqx.Module):
 
 def _kinematics(b: Body, params: Params) -> Kinematics:
     ph = params.phalange
-    # omega = (R I_b R^T)^-1 h = R I_b^-1 R^T h for orthonormal R; no inversion needed.
-    omega_b = matvec(b.rot.T, b.h) / ph.inertia
+    omega_b = b.l_b / ph.inertia  # I_b is diagonal in body axes
     return Kinematics(omega=matvec(b.rot, omega_b), v_c=b.p / ph.mass, omega_b=omega_b)
 
 
@@ -147,22 +155,27 @@ def _point(b: Body, k: Kinematics, params: Params, x_body):
 
 
 def _coupling(b: Body, k: Kinematics, params: Params):
-    """Joint forces at O11 (eqs. 10-15): force [N], torque [N m] in {0}, powers [W]."""
+    """Joint coupling at O11 (eqs. 10-15): force [N] and its moment about C [N m] in
+    {0}, the rotational couple [N m] in body axes, stored energy [J], heat rates [W]."""
     j = params.joint
     base = jnp.zeros(3)
     r_o, v_o, arm_o = _point(b, k, params, base)
     f_t = -j.kt * r_o - j.rt * v_o
-    tau = matvec(b.rot, -j.kr * b.theta - j.rr * k.omega_b)
+    couple = -j.kr * b.theta - j.rr * k.omega_b
     energy = 0.5 * jnp.sum(j.kt * r_o**2) + 0.5 * jnp.sum(j.kr * b.theta**2)
     heat_t = dot3(j.rt, v_o * v_o)
     heat_r = dot3(j.rr, k.omega_b * k.omega_b)
-    return f_t, cross3(arm_o, f_t) + tau, energy, heat_t, heat_r
+    return f_t, cross3(arm_o, f_t), couple, energy, heat_t, heat_r
 
 
-def _body_rates(b: Body, k: Kinematics, force, torque) -> Body:
-    """p' = sum F, h' = sum r x F + tau, R' = [w x] R, r_C' = v_C, theta_b' = omega_b."""
+def _body_rates(b: Body, k: Kinematics, force, moment, couple) -> Body:
+    """p' = sum F; Euler's equations l_b' = R^T (sum r x F) + tau_b - omega_b x l_b for
+    the moments `moment` about C in {0} and the couple `couple` = tau_b in body axes
+    (the same as h' = sum r x F + R tau_b for h = R l_b); R' = [w x] R, r_C' = v_C,
+    theta_b' = omega_b."""
     rot_dot = cross3(k.omega, b.rot.T).T  # [w x] R, column by column
-    return Body(force, torque, rot_dot, k.v_c, k.omega_b)
+    l_dot = matvec(b.rot.T, moment) + couple - cross3(k.omega_b, b.l_b)
+    return Body(force, l_dot, rot_dot, k.v_c, k.omega_b)
 
 
 class Aux(eqx.Module):
@@ -187,7 +200,7 @@ class Aux(eqx.Module):
 
 
 class Tendons(eqx.Module):
-    """Lines of pull of the n MTUs on one phalange (MODEL.md Sec. 5)."""
+    """Lines of pull of the n MTUs on one phalange (docs/model.md Sec. 5)."""
 
     insertion: Float[Array, "n 3"]  # P_i in {0} [m]
     velocity: Float[Array, "n 3"]  # dP_i/dt [m/s]
@@ -208,7 +221,7 @@ def tendons(b: Body, k: Kinematics, params: Params) -> Tendons:
 
 
 class Virtual(eqx.Module):
-    """The virtual phalange driven at its tip (MODEL.md Sec. 4): rates and forces."""
+    """The virtual phalange driven at its tip (docs/model.md Sec. 4): rates and forces."""
 
     d_body: Body
     qd_dot: Float[Array, "3"]  # drive spring rate [m/s]
@@ -227,9 +240,9 @@ def driven_virtual(vb: Body, vk: Kinematics, q_d, v_cmd, params: Params) -> Virt
     tip_v, v_tip_v, arm_tip = _point(vb, vk, params, ph.tip)
     qd_dot = v_cmd - v_tip_v
     f_dv = drv.kd * q_d + drv.rd * qd_dot
-    f_t, m_t, e_joint, h_t, h_r = _coupling(vb, vk, params)
+    f_t, m_t, couple, e_joint, h_t, h_r = _coupling(vb, vk, params)
     d_body = _body_rates(
-        vb, vk, f_t + f_dv + ph.mass * params.gravity, m_t + cross3(arm_tip, f_dv)
+        vb, vk, f_t + f_dv + ph.mass * params.gravity, m_t + cross3(arm_tip, f_dv), couple
     )
     return Virtual(d_body, qd_dot, f_dv, tip_v, e_joint, h_t, h_r)
 
@@ -264,13 +277,14 @@ def actuated_real(
     f_de = f_se - f_pe
     qpe_dot = f_de / mtu.rde
     s_dm = p_dm / mtu.free_mass
-    f_t, m_t, e_joint, h_t, h_r = _coupling(rb, rk, params)
+    f_t, m_t, couple, e_joint, h_t, h_r = _coupling(rb, rk, params)
     f_mtu = f_se[:, None] * tendon.direction
     d_body = _body_rates(
         rb,
         rk,
         f_t + jnp.sum(f_mtu, axis=0) + ph.mass * params.gravity,
         m_t + jnp.sum(cross3(tendon.arm, f_mtu), axis=0),
+        couple,
     )
     return Actuated(
         d_body, s_dm - qpe_dot - tendon.speed, qpe_dot, f_cf - f_se,
@@ -285,13 +299,13 @@ def evaluate(t, y: State, params: Params) -> tuple[State, Aux]:
     vk, rk = _kinematics(vb, params), _kinematics(rb, params)
     gravity_force = ph.mass * params.gravity
 
-    # Virtual phalange driven at its tip by the flow source (MODEL.md Sec. 4).
+    # Virtual phalange driven at its tip by the flow source (docs/model.md Sec. 4).
     tip_d, v_d = desired_tip(t, params.path, ph)
     offset, offset_rate = command_offset(t, params.command, params.path.t_start)
     v_cmd = v_d + offset_rate  # the commanded path: desired path + optimisable offset
     virt = driven_virtual(vb, vk, y.q_d, v_cmd, params)
 
-    # Lines of pull, real and virtual (MODEL.md Sec. 5).
+    # Lines of pull, real and virtual (docs/model.md Sec. 5).
     real_t, virt_t = tendons(rb, rk, params), tendons(vb, vk, params)
 
     # Muscle-tendon controllers, eq. 17 (muscles only pull).
@@ -353,7 +367,8 @@ def evaluate(t, y: State, params: Params) -> tuple[State, Aux]:
 
 
 def _kinetic(b: Body, k: Kinematics, ph) -> Float[Array, ""]:
-    return 0.5 * jnp.dot(b.p, b.p) / ph.mass + 0.5 * jnp.dot(k.omega, b.h)
+    """p^2 / 2m + omega . h / 2, with omega . h = omega_b . l_b."""
+    return 0.5 * jnp.dot(b.p, b.p) / ph.mass + 0.5 * jnp.dot(k.omega_b, b.l_b)
 
 
 def vector_field(t, y: State, params: Params) -> State:

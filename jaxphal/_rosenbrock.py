@@ -1,8 +1,9 @@
-"""Rodas4: a stiffly accurate Rosenbrock method as a diffrax solver.
+"""Rosenbrock methods: Rodas4, an adaptive diffrax solver, and ROS2, a fixed-step
+W-method for control intervals (`ros2`, used by `jaxphal.plant`).
 
-Hairer & Wanner, Solving ODEs II (2nd ed., 1996), Sec. IV.7, with the coefficients of
-their code RODAS in its transformed form: with W = I/(gamma h) - J, J = df/dy(t0, y0)
-and f_t = df/dt(t0, y0),
+Rodas4: Hairer & Wanner, Solving ODEs II (2nd ed., 1996), Sec. IV.7, with the
+coefficients of their code RODAS in its transformed form: with W = I/(gamma h) - J,
+J = df/dy(t0, y0) and f_t = df/dt(t0, y0),
 
     W k_i = f(t0 + c_i h, y0 + sum_j a_ij k_j) + sum_j (C_ij / h) k_j + d_i h f_t,
 
@@ -28,7 +29,8 @@ import numpy as np
 
 from ._linalg import lu_factor, lu_solve
 
-_GAMMA = 0.25
+_GAMMA = 0.25  # Rodas4
+_GAMMA_ROS2 = 1.0 + 0.5**0.5
 _C = np.array([0.0, 0.386, 0.21, 0.63, 1.0, 1.0])  # stage times c_i
 _D = np.array([0.25, -0.1043, 0.1035, -0.03620000000000023, 0.0, 0.0])  # d_i
 _A = [  # a_ij, j < i (stage 6 adds k5 to stage 5's argument: a_6j = a_5j, a_65 = 1)
@@ -174,3 +176,64 @@ class Rodas4(dfx.AbstractAdaptiveSolver):
 
     def func(self, terms, t0, y0, args):
         return terms.vf(t0, y0, args)
+
+
+def ros2(f, t0, y0, dt, n_sub: int, kinks=(), flag_iters: int = 2):
+    """y(t0 + dt) from the 1-D state y0 by `n_sub` ROS2 substeps of f(t, y) = dy/dt.
+
+    ROS2 is the two-stage L-stable Rosenbrock-W method of Verwer, Spee, Blom and
+    Hundsdorfer (SIAM J. Sci. Comput. 20, 1999), gamma = 1 + 1/sqrt(2), h = dt / n_sub:
+
+        (I - gamma h J) k1 = f(y_n)
+        (I - gamma h J) k2 = f(y_n + h k1) - 2 k1
+        y_{n+1} = y_n + h (3 k1 + k2) / 2
+
+    Second order for *any* matrix J (a W-method), so J = df/dy(t0, y0) is formed and
+    factorised once and reused by every substep: one LU and two evaluations of f per
+    substep, no Newton iterations, so a fixed cost (what a batched `lax.scan` wants).
+
+    `kinks` (static indices) marks components q that enter f only through max(q, 0)
+    (the tension-only SE springs). Their Jacobian columns switch between 0 (slack) and
+    the taut stiffness at q = 0, and a W with the wrong one is what makes a fixed-step
+    scheme blow up when a free-end mass snaps a slack tendon taut. So those columns C
+    are taken taut once (q -> max(q, tiny) leaves f unchanged to first order and puts
+    each max() on its sloped side), the rest A of W is factorised once, and every stage
+    picks its own slack/taut flags m (taut where q + h k_q > 0, iterated `flag_iters`
+    times) and solves (A - gamma h C diag(m) E^T) k = r by the Woodbury identity: one
+    k x k solve per flag pattern. The flags change stability, not the order.
+    """
+    h = dt / n_sub
+    gh = _GAMMA_ROS2 * h
+    idx = np.asarray(kinks, dtype=int)
+    eye = jnp.eye(y0.size, dtype=y0.dtype)
+    jac_at = lambda y: jax.jacfwd(lambda z: f(t0, z))(y)  # noqa: E731
+    if idx.size == 0:
+        lu = lu_factor(eye - gh * jac_at(y0))
+
+        def stage(x, r):
+            return lu_solve(lu, r)
+    else:
+        jac = jac_at(y0.at[idx].set(jnp.maximum(y0[idx], 1e-300)))
+        lu = lu_factor(eye - gh * jac.at[:, idx].set(0.0))
+        z = jax.vmap(lambda c: lu_solve(lu, c), 1, 1)(jac[:, idx])  # A^-1 C, (n, k)
+        g = gh * z[idx]  # gamma h E^T A^-1 C, (k, k)
+        eye_k = jnp.eye(idx.size, dtype=y0.dtype)
+
+        def flagged(m, uq):  # k_q for taut flags m
+            return lu_solve(lu_factor(eye_k - g * m[None, :]), uq)
+
+        def stage(x, r):
+            u = lu_solve(lu, r)
+            q, uq = x[idx], u[idx]
+            m = q > 0
+            for _ in range(flag_iters):
+                m = q + h * flagged(m, uq) > 0
+            return u + gh * (z @ jnp.where(m, flagged(m, uq), 0.0))
+
+    def substep(i, x):
+        t = t0 + i * h
+        k1 = stage(x, f(t, x))
+        k2 = stage(x, f(t + h, x + h * k1) - 2.0 * k1)
+        return x + h * (1.5 * k1 + 0.5 * k2)
+
+    return jax.lax.fori_loop(0, n_sub, substep, y0)

@@ -213,7 +213,9 @@ def solve(
         return ravel_pytree(vector_field(t, unravel(y), args))[0]
 
     blocks, block_field = causal_blocks(state0)
-    ts = jnp.linspace(0.0, options.t_end, options.n_save)
+    # Concrete (NumPy), so diffrax checks the save grid at trace time: no host callback
+    # in the compiled solve, which can then be serialised and cached (`jaxphal._cache`).
+    ts = np.linspace(0.0, options.t_end, options.n_save)
     controller = dfx.PIDController(
         rtol=options.rtol,
         atol=options.atol,
@@ -339,12 +341,33 @@ def simulate(config: Config, *, throw: bool = True, progress: bool = False) -> T
     """Simulate a `Config` (see `load_config`) and return its `Trajectory`.
 
     Jit-compiled; composes with `jax.jit`, `jax.vmap` and `jax.grad` (the parameters
-    are traced, the options static). A failed solve raises `SimulationError` (or, under
+    are traced, the options static). Called with concrete parameters, it runs the
+    compiled solve for `config.options` from the cache (`jaxphal._cache`: memory, then
+    disk), compiling it on first use. A failed solve raises `SimulationError` (or, under
     a transformation, an `eqx.error_if` runtime error); `throw=False` returns it with
-    `stats.result` set instead. `progress=True` shows a tqdm bar.
+    `stats.result` set instead. `progress=True` shows a tqdm bar (not cached: the bar
+    is a host callback).
     """
-    traj = _solve_jit(config.params, config.options, progress)
+    params = config.params
+    if progress or any(isinstance(x, jax.core.Tracer) for x in jax.tree.leaves(params)):
+        traj = _solve_jit(params, config.options, progress)
+    else:
+        traj = compiled_solve(config)(params)
     return check(traj) if throw else traj
+
+
+def compiled_solve(config: Config, timings: dict | None = None):
+    """The compiled `solve(params, config.options, throw=False)` for parameters shaped
+    like `config.params`, through the cache (`timings`: see `jaxphal._cache.compiled`)."""
+    from . import _cache
+
+    return _cache.compiled("solve", _solve_for(config.options), (config.params,),
+                           static=config.options, timings=timings)
+
+
+@functools.cache
+def _solve_for(options: Options):
+    return jax.jit(lambda params: solve(params, options, throw=False))
 
 
 @eqx.filter_jit

@@ -1,4 +1,6 @@
-"""File output: atomic (nothing half-written is ever left under its final name), and CSV."""
+"""Output files: atomic (nothing half-written is ever left under its final name), a
+rerun replaces an earlier run's files (no stale ones), CSV and JSON, and the versions
+that produced them."""
 
 from __future__ import annotations
 
@@ -53,22 +55,58 @@ def write_json(path: str | os.PathLike, obj) -> None:
     write_atomic(path, json.dumps(obj, indent=2, sort_keys=False) + "\n")
 
 
+def clear_outputs(out: str | os.PathLike, names) -> None:
+    """Remove the files (and folders) `names` that an earlier run wrote into `out`, so a
+    rerun that writes fewer of them (e.g. without a figure) leaves none stale. Only the
+    names a command owns are touched; anything else in `out` stays."""
+    out = Path(out)
+    for name in names:
+        path = out / name
+        if path.is_dir() and not path.is_symlink():
+            shutil.rmtree(path)
+        else:
+            path.unlink(missing_ok=True)
+
+
 @contextlib.contextmanager
-def staged_dir(out: str | os.PathLike):
+def staged_dir(out: str | os.PathLike, owned=()):
     """Yield a temporary directory beside `out`; on success move its files into `out`.
 
     Each file lands with an atomic rename, so a run that fails part-way leaves `out`
-    as it was.
+    as it was; then the files under `owned` (names of files and folders a command
+    writes) that this run did not write are removed.
     """
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(dir=out.parent, prefix=f".{out.name}.", suffix=".tmp"))
     try:
         yield tmp
-        for src in sorted(tmp.rglob("*")):
-            if src.is_file():
-                dst = out / src.relative_to(tmp)
-                dst.parent.mkdir(parents=True, exist_ok=True)
-                os.replace(src, dst)
+        written = {src.relative_to(tmp) for src in tmp.rglob("*") if src.is_file()}
+        for rel in sorted(written):
+            dst = out / rel
+            dst.parent.mkdir(parents=True, exist_ok=True)
+            os.replace(tmp / rel, dst)
+        for name in owned:  # what an earlier run wrote and this one did not
+            path = out / name
+            if path.is_dir():
+                for file in path.rglob("*"):
+                    if file.is_file() and file.relative_to(out) not in written:
+                        file.unlink()
+            elif Path(name) not in written:
+                path.unlink(missing_ok=True)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
+
+
+def versions() -> dict[str, str]:
+    """Python and package versions, for the provenance of output files."""
+    import sys
+    from importlib import metadata
+
+    out = {"python": sys.version.split()[0]}
+    for pkg in ("jaxphal", "jax", "jaxlib", "diffrax", "equinox", "optax", "numpy"):
+        try:
+            out[pkg] = metadata.version(pkg)
+        except metadata.PackageNotFoundError:
+            out[pkg] = "not installed"
+    return out

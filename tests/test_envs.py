@@ -12,13 +12,14 @@ import gymnasium as gym
 import jax
 import jax.numpy as jnp
 import numpy as np
+import optimistix as optx
 import pytest
 from gymnasium.utils.env_checker import check_env
 
 from jaxphal import envs
 import jaxphal as jp
 from conftest import config_path
-from jaxphal.envs import _physics as phys
+from jaxphal import plant as phys
 from jaxphal.envs import policies
 
 # The PD CNS in the env (1 ms control, ROS2 plant) against jaxphal.simulate (Kvaerno5,
@@ -176,13 +177,13 @@ def test_divergence_terminates_with_reason(track):
     assert float(r) <= -float(params.error_cap) * (float(params.horizon) - float(params.dt))
     # A tendon whose free end has flown off (slack beyond max_slack).
     divergence = jax.jit(track.divergence)
-    flown = eqx.tree_at(lambda x: x.plant.q_se, s, s.plant.q_se.at[2].set(-0.02))
+    flown = eqx.tree_at(lambda x: x.plant.mtu.q_se, s, s.plant.mtu.q_se.at[2].set(-0.02))
     assert envs.REASONS[int(divergence(flown, params))] == "tendon_slack"
     # An SE force far beyond F_max.
-    hard = eqx.tree_at(lambda x: x.plant.q_se, s, s.plant.q_se.at[0].set(1e-4))  # 16 N
+    hard = eqx.tree_at(lambda x: x.plant.mtu.q_se, s, s.plant.mtu.q_se.at[0].set(1e-4))  # 16 N
     assert envs.REASONS[int(divergence(hard, params))] == "tendon_force"
     # A phalange flopped over (tendon lengths far from the start lengths).
-    flip = eqx.tree_at(lambda x: x.plant.rigid.rot, s, jnp.diag(jnp.array([1.0, -1.0, -1.0])))
+    flip = eqx.tree_at(lambda x: x.plant.real.rot, s, jnp.diag(jnp.array([1.0, -1.0, -1.0])))
     assert envs.REASONS[int(divergence(flip, params))] == "tendon_length"
     # The start state itself is sane.
     assert int(divergence(s, params)) == 0
@@ -251,15 +252,15 @@ def test_integrator_matches_adaptive_solve(track):
 
     def env_run(y, n_sub):
         def body(y, f):
-            y = phys.advance_plant(y, f, ph, 0.01, n_sub)
+            y = phys.advance(y, f, ph, 0.01, n_sub)
             return y, phys.readout(y, ph).tip
         return jax.lax.scan(body, y, f_cf)[1]
 
-    solver = dfx.Kvaerno5(root_finder=jp._solve.optx.Newton(1e-10, 1e-12))
+    solver = dfx.Kvaerno5(root_finder=optx.Newton(1e-10, 1e-12))
 
     def ref_run(y):
         def body(y, f):
-            sol = dfx.diffeqsolve(dfx.ODETerm(lambda t, x, a: phys.plant_rates(x, a, ph)), solver,
+            sol = dfx.diffeqsolve(dfx.ODETerm(lambda t, x, a: phys.rates(x, a, ph)), solver,
                                   0.0, 0.01, 1e-4, y, args=f, max_steps=4096,
                                   stepsize_controller=dfx.PIDController(rtol=1e-9, atol=1e-12))
             y = jax.tree_util.tree_map(lambda x: x[-1], sol.ys)

@@ -95,23 +95,24 @@ def test_trained_policy_beats_zero_and_random(short_run):
 
 
 def _cli(*args):
-    return subprocess.run([sys.executable, "-m", *args], cwd=ROOT, capture_output=True, text=True,
-                          timeout=300)
+    return subprocess.run([sys.executable, "-m", "jaxphal", *args], cwd=ROOT, capture_output=True,
+                          text=True, timeout=300)
 
 
-@pytest.mark.parametrize("module", ["train.ppo", "train.evaluate"])
-def test_cli_help(module):
-    r = _cli(module, "--help")
+@pytest.mark.parametrize("command", ["train", "evaluate"])
+def test_cli_help(command):
+    r = _cli(command, "--help")
     assert r.returncode == 0 and "usage" in r.stdout
 
 
 @pytest.mark.parametrize("args, message", [
-    (("train.ppo", "--out", "x", "--steps", "-5"), "--steps: must be > 0"),
-    (("train.ppo", "--out", "x", "--env", "Nope"), "--env: invalid choice"),
-    (("train.ppo", "--env", "PhalangeTrack"), "--out"),
-    (("train.evaluate", "--checkpoint", "no/such.eqx"), "not found"),
-    (("train.evaluate", "--env", "PhalangeReach", "--episodes", "0"), "--episodes: must be > 0"),
-    (("train.evaluate",), "--env: required"),
+    (("train", "--out", "x", "--steps", "-5"), "--steps: must be > 0"),
+    (("train", "--out", "x", "--env", "Nope"), "--env: expected one of"),
+    (("train", "--env", "PhalangeTrack"), "--out"),
+    (("train", "--out", "x", "--num-envs", "3", "--rollout", "3"), "must be divisible by 4"),
+    (("evaluate", "--checkpoint", "no/such.eqx"), "not found"),
+    (("evaluate", "--env", "PhalangeReach", "--episodes", "0"), "--episodes: must be > 0"),
+    (("evaluate",), "--env: required"),
 ])
 def test_cli_bad_input_one_line(args, message):
     r = _cli(*args)

@@ -1,6 +1,6 @@
 """Score a trained agent next to the baselines on fixed seeds.
 
-    python -m train.evaluate --checkpoint runs/track/checkpoint.eqx [--episodes 16]
+    jaxphal evaluate --checkpoint runs/track/best.eqx [--episodes 16]
 
 Every policy runs the same episodes (the same reset keys, so the same tasks) of the
 checkpoint's env with its default params: the trained PPO agent (mean action), the
@@ -12,14 +12,12 @@ fraction of episodes terminated) and with --json writes it.
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import jax
 import numpy as np
 
 from jaxphal import envs
 from jaxphal.envs import policies
-from jaxphal.files import write_atomic, write_json
+from jaxphal.files import write_atomic
 
 
 def evaluate(env, params, agents: dict, episodes: int = 16, seed: int = 0,
@@ -79,48 +77,3 @@ def learning_curve(history, path, title="PPO", baselines: dict | None = None) ->
     buf = io.BytesIO()
     fig.savefig(buf, format="png")
     write_atomic(path, buf.getvalue())
-
-
-def main(argv=None) -> int:
-    from .ppo import _Parser
-
-    p = _Parser(prog="python -m train.evaluate", description=__doc__.split("\n\n")[0])
-    p.add_argument("--checkpoint", help="checkpoint.eqx written by train.ppo (omit: baselines only)")
-    p.add_argument("--env", choices=sorted(envs.ENVS), help="env (default: the checkpoint's)")
-    p.add_argument("--episodes", type=int, default=16)
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--json", help="write the table here")
-    p.add_argument("--curve", help="write the learning curve (with baselines) here, e.g. docs/x.png")
-    args = p.parse_args(argv)
-    if args.episodes <= 0:
-        p.error(f"--episodes: must be > 0, got {args.episodes}")
-    agents, meta = {}, None
-    if args.checkpoint:
-        from . import _agent
-
-        path = Path(args.checkpoint)
-        if not path.is_file() or not path.with_suffix(".json").is_file():
-            p.error(f"--checkpoint: {path} (and {path.with_suffix('.json').name}) not found")
-        try:
-            model, meta = _agent.load(path)
-        except Exception as e:  # noqa: BLE001  (a corrupt or foreign file)
-            p.error(f"--checkpoint: {path}: cannot load ({type(e).__name__}: {e})")
-        agents["ppo"] = _agent.as_policy(model)
-    name = args.env or (meta["ppo"]["env"] if meta else None)
-    if name is None:
-        p.error("--env: required without --checkpoint")
-    env = envs.ENVS[name]()
-    rows = evaluate(env, env.default_params, agents, episodes=args.episodes, seed=args.seed)
-    print_table(rows, f"{name}: {args.episodes} episodes, seed {args.seed}")
-    if args.json:
-        write_json(args.json, rows)
-    if args.curve:
-        if meta is None:
-            p.error("--curve: needs --checkpoint")
-        learning_curve(meta["history"], args.curve, title=f"PPO on {name}",
-                       baselines={k: v["return_mean"] for k, v in rows.items() if k != "ppo"})
-    return 0
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())

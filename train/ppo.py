@@ -1,6 +1,6 @@
 """PPO on the JAX-native phalange envs (equinox + optax, one jitted iteration).
 
-    python -m train.ppo --env PhalangeTrack --out runs/track
+    jaxphal train --env PhalangeTrack --out runs/track
 
 Each iteration steps `--num-envs` environments for `--rollout` control intervals
 inside one `lax.scan` (the functional env's auto-reset), computes GAE advantages
@@ -22,10 +22,7 @@ best.eqx/.json; the final evaluation scores that one.
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
-import json
-import sys
 import time
 from pathlib import Path
 
@@ -37,7 +34,7 @@ import optax
 
 from jaxphal import envs
 from jaxphal.envs import policies
-from jaxphal.files import write_atomic, write_json
+from jaxphal.files import clear_outputs, csv_text, write_atomic, write_json
 
 from . import _agent
 
@@ -68,6 +65,11 @@ class PPOConfig:
     @property
     def iterations(self) -> int:
         return max(1, self.total_steps // (self.num_envs * self.rollout))
+
+
+# What `train` writes into its output directory.
+OUTPUTS = ("checkpoint.eqx", "checkpoint.json", "optimizer.eqx", "best.eqx", "best.json",
+           "metrics.csv", "learning_curve.png", "eval.json")
 
 
 class Carry(eqx.Module):
@@ -188,43 +190,6 @@ def make(cfg: PPOConfig, env=None, params=None):
     return env, params, acfg, init, iteration
 
 
-class _Parser(argparse.ArgumentParser):
-    def error(self, message):  # one line, exit 2 (like jaxphal's CLI)
-        sys.stderr.write(f"{self.prog}: error: {message}\n")
-        raise SystemExit(2)
-
-
-def _positive(kind):
-    def parse(text):
-        try:
-            v = kind(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"expected a {kind.__name__}, got {text!r}") from None
-        if not v > 0:
-            raise argparse.ArgumentTypeError(f"must be > 0, got {text}")
-        return v
-
-    return parse
-
-
-def parser() -> argparse.ArgumentParser:
-    d = PPOConfig()
-    p = _Parser(prog="python -m train.ppo", description=__doc__.split("\n\n")[0])
-    p.add_argument("--env", choices=sorted(envs.ENVS), default=d.env)
-    p.add_argument("--out", required=True, help="output directory, e.g. runs/track")
-    p.add_argument("--steps", type=_positive(int), default=d.total_steps, help="total env steps")
-    p.add_argument("--num-envs", type=_positive(int), default=d.num_envs)
-    p.add_argument("--rollout", type=_positive(int), default=d.rollout)
-    p.add_argument("--lr", type=_positive(float), default=d.lr)
-    p.add_argument("--hidden", type=_positive(int), default=d.hidden)
-    p.add_argument("--seed", type=int, default=d.seed)
-    p.add_argument("--checkpoint-every", type=_positive(int), default=50, metavar="ITERS")
-    p.add_argument("--eval-episodes", type=int, default=16, help="0: skip the final evaluation")
-    p.add_argument("--resume", action="store_true", help="continue from --out/checkpoint.eqx")
-    p.add_argument("--no-progress", action="store_true", help="no tqdm bar")
-    return p
-
-
 def train(cfg: PPOConfig, out: Path, *, resume=False, checkpoint_every=50, progress=True,
           eval_episodes=16) -> dict:
     """Run PPO for `cfg`; returns the metrics history, the final model and the best one
@@ -242,6 +207,8 @@ def train(cfg: PPOConfig, out: Path, *, resume=False, checkpoint_every=50, progr
     select_key = jax.random.PRNGKey(cfg.seed + 1)
     score = eqx.filter_jit(lambda m: jnp.mean(policies.rollout(
         env, _agent.as_policy(m), params, select_key, cfg.select_episodes)["return"]))
+    if not resume:  # a new run: nothing of an earlier one may survive in `out`
+        clear_outputs(out, OUTPUTS)
     if resume:
         if not ckpt.exists():
             raise FileNotFoundError(f"{ckpt}: no checkpoint to resume from")
@@ -318,32 +285,6 @@ def optimiser(cfg: PPOConfig):
 
 
 def _write_metrics(out: Path, history) -> None:
-    if not history:
-        return
-    cols = list(history[0])
-    lines = [",".join(cols)] + [",".join(f"{r[c]:.6g}" for c in cols) for r in history]
-    write_atomic(out / "metrics.csv", "\n".join(lines) + "\n")
-
-
-def main(argv=None) -> int:
-    args = parser().parse_args(argv)
-    cfg = PPOConfig(env=args.env, total_steps=args.steps, num_envs=args.num_envs,
-                    rollout=args.rollout, lr=args.lr, hidden=args.hidden, seed=args.seed)
-    if cfg.num_envs * cfg.rollout % cfg.minibatches:
-        parser().error(f"--num-envs x --rollout must be divisible by {cfg.minibatches}")
-    out = Path(args.out)
-    if out.exists() and not out.is_dir():
-        parser().error(f"--out: {out} exists and is not a directory")
-    try:
-        train(cfg, out, resume=args.resume, checkpoint_every=args.checkpoint_every,
-              progress=not args.no_progress, eval_episodes=args.eval_episodes)
-    except (FileNotFoundError, ValueError) as e:
-        sys.stderr.write(f"python -m train.ppo: error: {e}\n")
-        return 2
-    print(json.dumps({"out": str(out), "checkpoint": str(out / "checkpoint.eqx"),
-                      "best": str(out / "best.eqx")}))
-    return 0
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())
+    if history:
+        cols = list(history[0])
+        write_atomic(out / "metrics.csv", csv_text(cols, [[r[c] for c in cols] for r in history]))

@@ -1,6 +1,8 @@
 """`jaxphal bench`: speed measured side by side in one run, printed as ratios.
 
 Sections (``--only``):
+- ``startup``: `jaxphal simulate` with figures and GIF in a fresh process, first with an
+  empty compile cache and then again, phase by phase;
 - ``simulate``: one warm 60 s flexion solve and its compile time, next to the test
   suite's NumPy/SciPy reference (tests/reference.py) at the same tolerances;
 - ``grad``: forward- and reverse-mode gradients of the 60 s flexion loss with respect to
@@ -10,8 +12,8 @@ Sections (``--only``):
   all (`jaxphal bench` makes one CPU device per core), with the config's solver and
   with Rodas4, next to a Python loop over `simulate` (each solver) and the SciPy
   reference, with peak memory;
-- ``env``: env steps/s of one Gymnasium env, a 64-env vector env and 256 JAX-native envs
-  stepped inside `lax.scan` (envs/bench.py).
+- ``env`` (added by the CLI from `jaxphal.envs.bench`): env steps/s of one Gymnasium env,
+  a 64-env vector env and 256 JAX-native envs stepped inside `lax.scan`.
 Timings are best-of-N wall clock on this machine.
 """
 
@@ -26,14 +28,15 @@ from pathlib import Path
 
 import jax
 
-from ._cli import CLIError, versions
-from ._config import load_config
+from ._config import ConfigError, load_config
+from .files import versions
 
 
 def _reference_module():
     path = Path(__file__).resolve().parent.parent / "tests" / "reference.py"
     if not path.exists():
-        raise CLIError(f"{path}: SciPy reference not found (run bench from a source checkout)")
+        raise ConfigError(f"{path}: the SciPy reference is part of a source checkout; "
+                          "run bench there or pass --skip-reference")
     spec = importlib.util.spec_from_file_location("jaxphal_reference", path)
     mod = importlib.util.module_from_spec(spec)
     sys.modules[spec.name] = mod  # dataclasses look their module up here
@@ -60,11 +63,52 @@ def best_of(fn, repeats: int) -> float:
 def reference_times(config_path, options, repeats: int) -> dict[str, float]:
     """Best-of-`repeats` wall time [s] of the SciPy reference (LSODA, Radau) at the
     solver tolerances of `options`."""
+    from ._config import case_path
+
     ref = _reference_module()
-    params = ref.load(config_path)
+    params = ref.load(case_path(config_path))
     return {method: best_of(lambda m=method: ref.simulate(params, rtol=options.rtol,
                                                            atol=options.atol, method=m), repeats)
             for method in ("LSODA", "Radau")}
+
+
+def bench_startup(args) -> dict:
+    """`jaxphal simulate CASE` with figures and GIF as a user runs it, in a fresh process:
+    first with an empty cache (trace and compile), then again (the solve loaded from the
+    cache), each phase timed inside the process; "python, other" is the rest of the wall
+    time (interpreter start, `import jaxphal`, argument parsing)."""
+    import json
+    import os
+    import subprocess
+    import tempfile
+
+    rows = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        env = {**os.environ, "JAXPHAL_CACHE_DIR": os.path.join(tmp, "cache")}
+        env.pop("EQX_ON_ERROR", None)
+        for run in ("first run", "repeat run"):
+            out = os.path.join(tmp, "out")
+            t0 = time.perf_counter()
+            done = subprocess.run([sys.executable, "-m", "jaxphal", "simulate", args.config,
+                                   "--out", out, "-q"], env=env, capture_output=True, text=True)
+            wall = time.perf_counter() - t0
+            if done.returncode:
+                raise ConfigError(f"bench startup: jaxphal simulate failed: {done.stderr.strip()}")
+            with open(os.path.join(out, "summary.json")) as f:
+                timings = json.load(f)["timings"]
+            phases = {k: timings[k] for k in ("import", "trace", "compile", "load", "solve",
+                                               "figures", "gif") if k in timings}
+            rows[run] = {"wall_s": wall, "cache": timings["source"], **phases,
+                         "python, other": wall - sum(phases.values())}
+    print(f"\n== startup: jaxphal simulate {args.config} (figures and GIF), fresh process, "
+          "empty cache then warm [s]")
+    names = ["wall_s", "python, other", "import", "trace", "compile", "load", "solve", "figures",
+             "gif"]
+    print(f"{'':12s}" + "".join(f"{n.removesuffix('_s'):>14s}" for n in names) + f"{'cache':>10s}")
+    for run, r in rows.items():
+        cells = "".join(f"{r[n]:14.2f}" if n in r else f"{'-':>14s}" for n in names)
+        print(f"{run:12s}{cells}{r['cache']:>10s}")
+    return rows
 
 
 def bench_simulate(args) -> dict:
@@ -222,23 +266,19 @@ def bench_sweep(args) -> dict:
     return rows
 
 
-def bench_env(args) -> dict:
-    from envs.bench import bench_env as run  # envs/ sits beside jaxphal/ in the checkout
-
-    return run(args)
+SECTIONS = {"startup": bench_startup, "simulate": bench_simulate, "grad": bench_grad,
+            "sweep": bench_sweep}
 
 
-SECTIONS = {"simulate": bench_simulate, "grad": bench_grad, "sweep": bench_sweep, "env": bench_env}
-
-
-def main(args) -> int:
-    only = args.only.split(",") if args.only else list(SECTIONS)
-    unknown = [s for s in only if s not in SECTIONS]
+def main(args, sections=SECTIONS) -> int:
+    """Run the sections named by `args.only` (default: all of `sections`)."""
+    only = args.only.split(",") if args.only else list(sections)
+    unknown = [s for s in only if s not in sections]
     if unknown:
-        raise CLIError(f"--only: unknown section {unknown[0]!r}; expected {', '.join(SECTIONS)}")
+        raise ConfigError(f"--only: unknown section {unknown[0]!r}; expected {', '.join(sections)}")
     report = {"versions": versions(), "device": str(jax.devices()[0])}
     for name in only:
-        report[name] = SECTIONS[name](args)
+        report[name] = sections[name](args)
     if args.json:
         from .files import write_json
 

@@ -1,0 +1,140 @@
+"""The model's phalanges for a controller of one's own: fixed-step, input held.
+
+The real phalange and its Hill MTUs with the activation forces F_CF given (what an
+agent of `jaxphal.envs` sets), and the virtual phalange driven at its tip (what the
+paper's PD CNS follows): the equations and state classes (`Body`, `Muscles`) of
+`simulate` (docs/model.md Secs. 2-7), advanced over one control interval with the
+input held (zero-order hold) by ROS2, a fixed-step Rosenbrock-W method with one
+Jacobian per interval (`jaxphal._rosenbrock.ros2`). Pure and jit-/vmap-able:
+
+    y = plant.rest(params)
+    y = plant.advance(y, f_cf, params, dt=0.01, n_sub=2)
+    r = plant.readout(y, params)  # tip, tendon lengths and rates, SE forces, ...
+"""
+
+from __future__ import annotations
+
+from typing import Callable
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.flatten_util import ravel_pytree
+from jaxtyping import Array, Float
+
+from ._dynamics import (
+    Body, Muscles, _kinematics, _point, actuated_real, driven_virtual, initial_state, tendons,
+)
+from ._params import Params
+from ._rosenbrock import ros2
+
+__all__ = [
+    "Body", "Muscles", "Plant", "Readout", "VirtualPhalange", "advance", "advance_virtual",
+    "rates", "readout", "rest", "rest_virtual", "virtual_rates", "virtual_tendons",
+]
+
+
+class Plant(eqx.Module):
+    """The real phalange and its MTUs (33 numbers for four MTUs; `mtu.eps` is None)."""
+
+    real: Body
+    mtu: Muscles
+
+
+def rest(params: Params) -> Plant:
+    """Upright, at rest, every MTU element unstretched (docs/model.md Sec. 8)."""
+    y = initial_state(params, energy=False)
+    return Plant(y.real, Muscles(y.mtu.q_se, y.mtu.q_pe, y.mtu.p_dm, None))
+
+
+def rates(y: Plant, f_cf, params: Params) -> Plant:
+    """dy/dt for the activation forces `f_cf` (n,) [N] (eqs. 19-23)."""
+    k = _kinematics(y.real, params)
+    m = y.mtu
+    a = actuated_real(y.real, k, tendons(y.real, k, params), m.q_se, m.q_pe, m.p_dm, f_cf, params)
+    return Plant(a.d_body, Muscles(a.dq_se, a.dq_pe, a.dp_dm, None))
+
+
+def advance(y: Plant, f_cf, params: Params, dt, n_sub: int) -> Plant:
+    """The plant after `dt` [s] with `f_cf` [N] held: `n_sub` ROS2 substeps, the SE
+    extensions treated as the tension-only kinks they are (see `ros2`)."""
+    return _advance(y, lambda t, x: rates(x, f_cf, params), 0.0, dt, n_sub,
+                    lambda x: x.real, lambda x: x.mtu.q_se)
+
+
+class Readout(eqx.Module):
+    """What sensors see of the plant (SI units, {0} frame)."""
+
+    rot: Float[Array, "3 3"]  # R, body to {0}
+    omega: Float[Array, "3"]  # angular velocity [rad/s]
+    tip: Float[Array, "3"]  # tip position O12 [m]
+    tip_vel: Float[Array, "3"]  # [m/s]
+    base: Float[Array, "3"]  # base point O11 [m]
+    insertion: Float[Array, "n 3"]  # P_i [m]
+    length: Float[Array, " n"]  # tendon lengths |H_i - P_i| [m]
+    length_rate: Float[Array, " n"]  # d length / dt [m/s]
+    f_se: Float[Array, " n"]  # MTU force on the phalange [N]
+
+
+def readout(y: Plant, params: Params) -> Readout:
+    body = y.real
+    k = _kinematics(body, params)
+    tip, tip_vel, _ = _point(body, k, params, params.phalange.tip)
+    base = _point(body, k, params, jnp.zeros(3))[0]
+    t = tendons(body, k, params)
+    f_se = params.mtu.kse * jnp.maximum(y.mtu.q_se, 0.0)
+    return Readout(body.rot, k.omega, tip, tip_vel, base, t.insertion, t.length, -t.speed, f_se)
+
+
+class VirtualPhalange(eqx.Module):
+    """The emulated CNS's virtual phalange and its drive spring (docs/model.md Sec. 4)."""
+
+    virtual: Body
+    q_d: Float[Array, "3"]  # drive spring displacement [m]
+
+
+def rest_virtual(params: Params) -> VirtualPhalange:
+    y = initial_state(params, energy=False)
+    return VirtualPhalange(y.virtual, y.q_d)
+
+
+def virtual_rates(y: VirtualPhalange, v_cmd, params: Params) -> VirtualPhalange:
+    """dy/dt with the tip driven at velocity `v_cmd` (3,) [m/s] (eqs. 24-28)."""
+    k = _kinematics(y.virtual, params)
+    v = driven_virtual(y.virtual, k, y.q_d, v_cmd, params)
+    return VirtualPhalange(v.d_body, v.qd_dot)
+
+
+def advance_virtual(y: VirtualPhalange, v_cmd: Callable, t0, params: Params, dt,
+                    n_sub: int) -> VirtualPhalange:
+    """The virtual phalange after `dt` [s] from time `t0` [s], its tip driven at the
+    velocity `v_cmd(t)` [m/s]: `n_sub` ROS2 substeps."""
+    return _advance(y, lambda t, x: virtual_rates(x, v_cmd(t), params), t0, dt, n_sub,
+                    lambda x: x.virtual)
+
+
+def virtual_tendons(y: VirtualPhalange, params: Params):
+    """Virtual tendon lengths [m] and their rates [m/s]."""
+    k = _kinematics(y.virtual, params)
+    t = tendons(y.virtual, k, params)
+    return t.length, -t.speed
+
+
+def _advance(y, field, t0, dt, n_sub, body, kinked=None):
+    """`ros2` on the flat state of `y` (a PyTree; `field(t, y)` its rates), then one
+    Newton-Schulz step of the rotation `body(y).rot` towards the nearest rotation,
+    R (3 I - R^T R) / 2 (a fixed-step scheme drifts off R^T R = I)."""
+    flat, unravel = ravel_pytree(y)
+    kinks = () if kinked is None else _indices(y, kinked)
+    y = unravel(ros2(lambda t, z: ravel_pytree(field(t, unravel(z)))[0], t0, flat, dt, n_sub,
+                     kinks))
+    rot = body(y).rot
+    return eqx.tree_at(lambda x: body(x).rot, y, 0.5 * rot @ (3.0 * jnp.eye(3) - rot.T @ rot))
+
+
+def _indices(y, where) -> np.ndarray:
+    """Positions of the leaf `where(y)` in `ravel_pytree(y)` (static)."""
+    mask = jax.tree_util.tree_map(lambda a: np.zeros(np.shape(a), bool), y)
+    mask = eqx.tree_at(where, mask, np.ones(np.shape(where(y)), bool))
+    return np.flatnonzero(np.concatenate([np.ravel(a) for a in jax.tree_util.tree_leaves(mask)]))
