@@ -18,6 +18,7 @@ import sys
 import time
 from pathlib import Path
 
+_T0 = time.perf_counter()  # when the command line started loading (see cmd_simulate)
 EXIT_USAGE, EXIT_FAILED = 2, 1
 # What `simulate` writes into its output directory (stale ones are removed on a rerun).
 SIMULATE_OUTPUTS = ("trajectory.csv", "summary.json", "figures")
@@ -84,29 +85,45 @@ def trajectory_table(traj) -> tuple[list[str], list]:
     return [c[0] for c in cols], np.column_stack([np.asarray(c[1]) for c in cols])
 
 
-def summary(traj, config, timings: dict) -> dict:
-    """`summary.json` of a simulated case: errors, forces, solver steps, timings [s]."""
-    import numpy as np
+def _summary_values(traj) -> dict:
+    """The metrics of `summary.json` (JAX), compiled as one cached program."""
+    import jax.numpy as jnp
 
     from . import _metrics as m
+
+    out = {
+        "tracking_rms_mm": m.tracking_rms_mm(traj),
+        "tracking_max_mm": jnp.max(jnp.linalg.norm(traj.real_com - traj.virtual_com, axis=1)) * 1e3,
+        "tip_rms_mm": m.tip_rms_mm(traj),
+        "tip_max_mm": m.tip_max_mm(traj),
+        "f_se_peak_n": m.peak_force(traj),
+        "f_se_min_n": m.min_force(traj),
+        "f_cf_peak_n": jnp.max(traj.f_cf, axis=0),
+        "f_cf_min_n": jnp.min(traj.f_cf[1:], axis=0),
+        "effort_n2": m.effort(traj),
+    }
+    if traj.energy is not None:
+        out["energy_residual_max_j"] = jnp.max(jnp.abs(traj.energy.residual))
+        out["energy_residual_relative"] = m.energy_residual(traj)
+    return out
+
+
+def summary(traj, config, timings: dict) -> dict:
+    """`summary.json` of a simulated case: errors, forces, solver steps, timings [s]."""
+    import jax
+    import numpy as np
+
+    from . import _cache
     from ._solve import status
     from .files import versions
 
-    f = lambda x: float(np.asarray(x))  # noqa: E731
-    vec = lambda x: [float(v) for v in np.asarray(x)]  # noqa: E731
+    values = _cache.compiled("summary", jax.jit(_summary_values), (traj,), static=config.options)(traj)
+    values = {k: np.asarray(v).tolist() for k, v in values.items()}
     out = {
         "case": config.params.path.kind,
         "status": status(traj.stats.result),
-        "tracking_rms_mm": f(m.tracking_rms_mm(traj)),
-        "tracking_max_mm": f(np.max(np.linalg.norm(traj.real_com - traj.virtual_com, axis=1)) * 1e3),
-        "tip_rms_mm": f(m.tip_rms_mm(traj)),
-        "tip_max_mm": f(m.tip_max_mm(traj)),
-        "f_se_peak_n": vec(m.peak_force(traj)),
-        "f_se_min_n": vec(m.min_force(traj)),
-        "f_cf_peak_n": vec(np.max(traj.f_cf, axis=0)),
-        "f_cf_min_n": vec(np.min(traj.f_cf[1:], axis=0)),
-        "slack_mtus": [i + 1 for i, v in enumerate(np.asarray(m.min_force(traj))) if v <= 0.0],
-        "effort_n2": f(m.effort(traj)),
+        **values,
+        "slack_mtus": [i + 1 for i, v in enumerate(values["f_se_min_n"]) if v <= 0.0],
         "solver": {
             "name": config.options.solver,
             "steps": int(traj.stats.num_steps),
@@ -118,10 +135,9 @@ def summary(traj, config, timings: dict) -> dict:
         "timings": timings,
         "versions": versions(),
     }
-    if traj.energy is not None:
-        out["energy_residual_max_j"] = f(np.max(np.abs(traj.energy.residual)))
-        out["energy_residual_relative"] = f(m.energy_residual(traj))
-    return out
+    order = ["case", "status", "tracking_rms_mm", "tracking_max_mm", "tip_rms_mm", "tip_max_mm",
+             "f_se_peak_n", "f_se_min_n", "f_cf_peak_n", "f_cf_min_n", "slack_mtus", "effort_n2"]
+    return {k: out[k] for k in order + [k for k in out if k not in order]}
 
 
 def _say(args, text: str) -> None:
@@ -139,9 +155,8 @@ def cmd_cases(args) -> int:
 
 
 def cmd_simulate(args) -> int:
-    """Timings go to summary.json: import (the model's modules), trace and compile or
-    load (the compiled solve), solve, figures and gif [s]."""
-    t0 = time.perf_counter()
+    """Timings go to summary.json: import (from loading this module: the model's
+    modules), trace and compile or load (the compiled solve), solve, figures and gif [s]."""
     import jax
     import numpy as np
 
@@ -150,7 +165,7 @@ def cmd_simulate(args) -> int:
     from ._solve import check, compiled_solve
     from .files import csv_text, staged_dir, write_atomic, write_json
 
-    timings = {"import": time.perf_counter() - t0}
+    timings = {"import": time.perf_counter() - _T0}
     config = load_config(args.config, args.set)
     out = Path(args.out) if args.out else Path("out") / Path(args.config).stem
     exe = compiled_solve(config, timings)
@@ -161,6 +176,7 @@ def cmd_simulate(args) -> int:
     traj = jax.block_until_ready(exe(config.params))
     timings["solve"] = time.perf_counter() - t0
     check(traj)
+    info = summary(traj, config, timings)  # timings filled in below, before writing
     traj = jax.tree_util.tree_map(np.asarray, traj)
     with staged_dir(out, owned=SIMULATE_OUTPUTS) as tmp:
         write_atomic(tmp / "trajectory.csv", csv_text(*trajectory_table(traj)))
@@ -173,7 +189,6 @@ def cmd_simulate(args) -> int:
                 t0 = time.perf_counter()
                 _figures.animation(traj, tmp / "figures" / "animation.gif")
                 timings["gif"] = time.perf_counter() - t0
-        info = summary(traj, config, timings)
         write_json(tmp / "summary.json", info)
     if not args.quiet:
         print(

@@ -41,13 +41,13 @@ def _np(traj):
     return jax.tree_util.tree_map(np.asarray, traj)
 
 
-def _figure(figsize, nrows=None, ncols=1, adjust=None, **kw):
+def _figure(figsize, nrows=None, ncols=1, adjust=None, dpi=None, **kw):
     """A Figure on its own Agg canvas, with fig.subplots(nrows, ncols, **kw) when nrows
     is given; `adjust` are fixed subplots_adjust margins (no tight bbox: one draw)."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
-    fig = Figure(figsize=figsize)
+    fig = Figure(figsize=figsize, dpi=dpi)
     FigureCanvasAgg(fig)
     if adjust:
         fig.subplots_adjust(**adjust)
@@ -106,7 +106,7 @@ def posture_axes(ax, view="oblique", length: float = 0.04, fontsize: float = 7) 
         return
     m = view_matrix(view)
     step = 10.0 * round(w / 30.0) or 10.0
-    ticks = np.arange(-w, w + 1e-9, step)
+    ticks = np.arange(np.ceil(-w / step) * step, w + 1e-9, step)
     yticks = np.arange(0.0, h + 1e-9, step * 1.5)
 
     def line(p, q, **kw):
@@ -341,9 +341,8 @@ def animation_frames(traj, frames: int = 60, kind: str | None = None, size=(800,
     axes; only the moving artists are redrawn per frame (blitting on an Agg canvas)."""
     traj = _np(traj)
     idx = np.linspace(0, len(traj.t) - 1, frames).round().astype(int)
-    fig = _figure((size[0] / dpi, size[1] / dpi),
+    fig = _figure((size[0] / dpi, size[1] / dpi), dpi=dpi,
                   adjust=dict(left=0.0, right=0.99, bottom=0.1, top=0.86, wspace=0.1))
-    fig.set_dpi(dpi)
     length = _length(traj)
     plane = _PLANES.get(kind, ((0, 2), "distal"))[1]
     f_scale = float(np.max(np.abs(traj.f_se))) or 1.0
