@@ -143,7 +143,7 @@ def compiled(name: str, fn, args: tuple, static=(), timings: dict | None = None)
     path = None if directory is None else directory / f"{name}-{k}.jaxexe"
     if path is not None and path.exists():
         t0 = time.perf_counter()
-        exe = _load(path)
+        exe = _load(path, _devices(args))
         if exe is not None:
             timings.update(source="disk", load=time.perf_counter() - t0)
             _MEMORY[k] = exe
@@ -168,7 +168,15 @@ def _prepare_lapack() -> None:
     lapack.prepare_lapack_call("getrf_ffi", np.dtype(np.float64))
 
 
-def _load(path: Path):
+def _devices(args) -> list:
+    """The devices a program for `args` runs on: those of their shardings, else the
+    default device (where `jax.jit` places uncommitted arguments)."""
+    found = {d for x in jax.tree_util.tree_leaves(args)
+             if getattr(x, "sharding", None) is not None for d in x.sharding.device_set}
+    return sorted(found, key=lambda d: d.id) if found else [jax.devices()[0]]
+
+
+def _load(path: Path, devices: list):
     from jax.experimental import serialize_executable
 
     try:
@@ -177,7 +185,8 @@ def _load(path: Path):
         with open(path, "rb") as f:
             entry = pickle.load(f)
         exe = serialize_executable.deserialize_and_load(
-            entry["serialized"], entry["in_tree"], entry["out_tree"])
+            entry["serialized"], entry["in_tree"], entry["out_tree"],
+            backend=devices[0].client, execution_devices=devices)
         os.utime(path)  # recently used: pruned last
         return exe
     except Exception:  # noqa: BLE001  (corrupt, truncated or foreign: compile again)

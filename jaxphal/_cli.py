@@ -114,7 +114,7 @@ def summary(traj, config, timings: dict) -> dict:
     import numpy as np
 
     from . import _cache
-    from ._solve import status
+    from ._solve import resolved, status
     from .files import versions
 
     values = _cache.compiled("summary", jax.jit(_summary_values), (traj,), static=config.options)(traj)
@@ -125,7 +125,7 @@ def summary(traj, config, timings: dict) -> dict:
         **values,
         "slack_mtus": [i + 1 for i, v in enumerate(values["f_se_min_n"]) if v <= 0.0],
         "solver": {
-            "name": config.options.solver,
+            "name": resolved(config.options, differentiated=False).solver,
             "steps": int(traj.stats.num_steps),
             "accepted": int(traj.stats.num_accepted),
             "rejected": int(traj.stats.num_rejected),

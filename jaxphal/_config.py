@@ -10,6 +10,7 @@ import dataclasses
 import math
 import os
 import pathlib
+import re
 import tomllib
 from collections.abc import Iterable, Mapping
 from importlib import resources
@@ -92,10 +93,11 @@ SCHEMA: dict[str, dict[str, Spec]] = {
                         default=()),
     },
     "solver": {
-        "name": Spec("choice", "", "solver: diffrax's, or rodas4 (Rosenbrock, fastest for "
-                     "forward runs and sweeps)", default="kvaerno5",
-                     choices=("kvaerno3", "kvaerno4", "kvaerno5", "rodas4", "tsit5", "dopri5",
-                              "dopri8")),
+        "name": Spec("choice", "", "solver: auto (rodas4 for forward solves and sweeps, "
+                     "kvaerno5 for gradients), rodas4 (Rosenbrock) or one of diffrax's",
+                     default="auto",
+                     choices=("auto", "kvaerno3", "kvaerno4", "kvaerno5", "rodas4", "tsit5",
+                              "dopri5", "dopri8")),
         "root_finder": Spec("choice", "", "stage solves of implicit solvers: newton = "
                             "Jacobian every iteration (robust), chord = once per stage (cheaper), "
                             "chord-step = once per step (cheapest in vmapped sweeps)",
@@ -383,6 +385,9 @@ TRACED = tuple(
 )
 
 
+_INDEXED = re.compile(r"^(?P<path>[a-z_]+\.[a-z_]+)(?:\[(?P<idx>\d+(?:,\d+)*)\])?$")
+
+
 def _getter(path: str):
     if path not in TRACED:
         raise ConfigError(
@@ -395,14 +400,34 @@ def _getter(path: str):
     return lambda p: getattr(getattr(p, field), key)
 
 
+def _parse(params: Params, name: str):
+    """(getter of the whole leaf, index) for 'section.key' or 'section.key[i,...]'."""
+    m = _INDEXED.match(name)
+    if not m:
+        raise ConfigError(f"{name}: expected section.key or section.key[i]")
+    get = _getter(m["path"])
+    idx = tuple(int(i) for i in m["idx"].split(",")) if m["idx"] else ()
+    if idx:
+        shape = get(params).shape
+        if len(idx) != len(shape) or any(i >= n for i, n in zip(idx, shape)):
+            raise ConfigError(f"{name}: {m['path']} has shape {tuple(shape)}; index it with "
+                              f"{len(shape)} number(s) below {tuple(shape)}" if shape else
+                              f"{name}: {m['path']} is a scalar; give no index")
+    return get, idx
+
+
 def get_param(params: Params, path: str):
-    """The traced leaf named by a dotted config path, e.g. 'controller.kp'."""
-    return _getter(path)(params)
+    """The traced value named by a dotted config path: 'controller.kp', or one entry of
+    an array leaf, 'joint.kr[0]', 'mtu.insertions[1,2]'."""
+    get, idx = _parse(params, path)
+    return get(params)[idx] if idx else get(params)
 
 
 def set_param(params: Params, path: str, value) -> Params:
-    """`params` with the leaf at dotted `path` replaced (keeps dtype/shape)."""
-    get = _getter(path)
+    """`params` with the value at dotted `path` (as for `get_param`) replaced; the leaf
+    keeps its dtype and shape. The one way parameters are set (sweeps, tuning, CLI)."""
+    get, idx = _parse(params, path)
     old = get(params)
-    new = jnp.broadcast_to(jnp.asarray(value, dtype=old.dtype), old.shape)
+    value = jnp.asarray(value, dtype=old.dtype)
+    new = old.at[idx].set(value) if idx else jnp.broadcast_to(value, old.shape)
     return eqx.tree_at(get, params, new)

@@ -137,7 +137,7 @@ class Options:
 
     t_end: float = 60.0  # [s]
     save_dt: float = 0.1  # [s]
-    solver: str = "kvaerno5"
+    solver: str = "auto"  # "auto": rodas4, or kvaerno5 when differentiated (`solve`)
     root_finder: str = "newton"  # "newton" | "chord" (implicit solvers' stage solves)
     rtol: float = 1e-6
     atol: float = 1e-9

@@ -59,13 +59,6 @@ def desired_tip(
     return pos, vel
 
 
-def breakpoints(path: Path) -> Float[Array, " k"]:
-    """Times [s] where the drive has a kink or a jump, for the step-size controller."""
-    if path.kind == "circumduction":
-        return jnp.stack([path.t_start])
-    t1 = path.t_start + path.rise
-    t2 = t1 + path.dwell
-    return jnp.stack([path.t_start, t1, t2, t2 + path.fall])
 
 
 def command_offset(t, command: Command, t_start):

@@ -198,8 +198,8 @@ def ros2(f, t0, y0, dt, n_sub: int, kinks=(), flag_iters: int = 2):
     scheme blow up when a free-end mass snaps a slack tendon taut. So those columns C
     are taken taut once (q -> max(q, tiny) leaves f unchanged to first order and puts
     each max() on its sloped side), the rest A of W is factorised once, and every stage
-    picks its own slack/taut flags m (taut where q + h k_q > 0, iterated `flag_iters`
-    times) and solves (A - gamma h C diag(m) E^T) k = r by the Woodbury identity: one
+    picks its own slack/taut flags m (taut where q + h k_q > 0, q taken at the stage's
+    argument y_n or y_n + h k1, iterated `flag_iters` times) and solves (A - gamma h C diag(m) E^T) k = r by the Woodbury identity: one
     k x k solve per flag pattern. The flags change stability, not the order.
     """
     h = dt / n_sub
@@ -222,7 +222,7 @@ def ros2(f, t0, y0, dt, n_sub: int, kinks=(), flag_iters: int = 2):
         def flagged(m, uq):  # k_q for taut flags m
             return lu_solve(lu_factor(eye_k - g * m[None, :]), uq)
 
-        def stage(x, r):
+        def stage(x, r):  # k with W k = r, the flags from q = x[kinks]
             u = lu_solve(lu, r)
             q, uq = x[idx], u[idx]
             m = q > 0
@@ -233,7 +233,8 @@ def ros2(f, t0, y0, dt, n_sub: int, kinks=(), flag_iters: int = 2):
     def substep(i, x):
         t = t0 + i * h
         k1 = stage(x, f(t, x))
-        k2 = stage(x, f(t + h, x + h * k1) - 2.0 * k1)
+        x1 = x + h * k1
+        k2 = stage(x1, f(t + h, x1) - 2.0 * k1)
         return x + h * (1.5 * k1 + 0.5 * k2)
 
     return jax.lax.fori_loop(0, n_sub, substep, y0)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 
 import diffrax as dfx
@@ -167,6 +168,17 @@ def _solver(options: Options, batching: str = "vmap", blocks: tuple[int, ...] = 
     raise ValueError(f"solver.root_finder: unknown {options.root_finder!r}; expected {ROOT_FINDERS}")
 
 
+def resolved(options: Options, differentiated: bool) -> Options:
+    """`options` with `solver = "auto"` made concrete: Rodas4 for forward solves (2-5x
+    faster than Kvaerno5 per solve and 10-100x more accurate at the same tolerances) and
+    Kvaerno5 for solves that are differentiated (an `adjoint` given, as `rollout` does):
+    differentiating a Rosenbrock step differentiates its Jacobian, which costs 20-25x a
+    solve where Kvaerno5's gradients cost 2-5x (docs/performance.md)."""
+    if options.solver != "auto":
+        return options
+    return dataclasses.replace(options, solver="kvaerno5" if differentiated else "rodas4")
+
+
 def causal_blocks(state0: State):
     """The flat state's causal blocks (see `State`) for Rodas4: their bounds (n_cns,
     n_phys) (the CNS evolves on its own, the plant follows it, the energy ledger after
@@ -202,6 +214,7 @@ def solve(
     "vmap" (default, differentiable), "cpu" (vectorised solves, for CPU sweeps) or
     "cpu-memberwise" (several CPU devices at once).
     """
+    options = resolved(options, differentiated=adjoint is not None)
     state0 = initial_state(params, options.energy)
     y0, unravel = ravel_pytree(state0)
 

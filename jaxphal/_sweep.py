@@ -33,12 +33,11 @@ import numpy as np
 from jax.sharding import SingleDeviceSharding
 
 from . import _metrics
-from ._config import ConfigError, get_param, to_dict
+from ._config import ConfigError, get_param, set_param, to_dict
 from .files import csv_text
 from ._params import Config, Params
 from ._solve import solve, status_name
 
-_INDEX = re.compile(r"^(?P<path>[a-z_]+\.[a-z_]+)(?:\[(?P<idx>\d+(?:,\d+)*)\])?$")
 
 
 # ------------------------------------------------------------------ grid specs
@@ -73,21 +72,6 @@ def parse_grid(text: str) -> tuple[str, np.ndarray]:
     return path, values
 
 
-def _setter(params: Params, name: str):
-    """(leaf path, index) of the scalar entry named `name` ('controller.kp', 'joint.kr[2]')."""
-    m = _INDEX.match(name)
-    if not m:
-        raise ConfigError(f"--grid {name}: expected section.key or section.key[i]")
-    leaf = get_param(params, m["path"])  # raises a ConfigError for unknown paths
-    idx = tuple(int(i) for i in m["idx"].split(",")) if m["idx"] else ()
-    if len(idx) != leaf.ndim or any(i >= n for i, n in zip(idx, leaf.shape)):
-        raise ConfigError(
-            f"--grid {name}: {m['path']} has shape {tuple(leaf.shape)}; "
-            + ("index one number, e.g. " + m["path"] + "[0]" if leaf.ndim else "no index")
-        )
-    return m["path"], idx
-
-
 def members(grid: Mapping[str, np.ndarray], zipped: bool = False) -> dict[str, np.ndarray]:
     """Member values per path: full factorial (last path fastest) or zipped."""
     paths = list(grid)
@@ -103,14 +87,6 @@ def members(grid: Mapping[str, np.ndarray], zipped: bool = False) -> dict[str, n
 
 
 # ------------------------------------------------------------------ the batched kernel
-def _apply(params: Params, leaves, values) -> Params:
-    for (path, idx), v in zip(leaves, values):
-        old = get_param(params, path)
-        new = old.at[idx].set(v) if idx else jnp.asarray(v, old.dtype)
-        params = eqx.tree_at(lambda p, path=path: get_param(p, path), params, new)
-    return params
-
-
 def member_metrics(traj) -> dict:
     """Scalar metrics of one member (see README: sweep columns)."""
     out = {
@@ -129,44 +105,41 @@ def member_metrics(traj) -> dict:
 
 
 @functools.cache
-def _kernel(options, leaves, keep: bool, batching: str):
+def _kernel(options, names, keep: bool, batching: str):
     """jit(vmap(member)); cached, so a new grid or new values never retrace."""
 
     def one(params, values):
-        traj = solve(_apply(params, leaves, values), options, throw=False,
+        for name, value in zip(names, values):
+            params = set_param(params, name, value)
+        traj = solve(params, options, throw=False,
                      batching=batching)
         return member_metrics(traj), (traj if keep else None)
 
     return jax.jit(jax.vmap(one, in_axes=(None, 0)))
 
 
-_COMPILED: dict = {}
-
-
-def _compiled(config: Config, leaves, keep: bool, devices: tuple, per_device: int):
+def _compiled(config: Config, names: tuple, keep: bool, devices: tuple, per_device: int):
     """({device: executable} for this process's devices, compile seconds): compiled ahead
-    of time once per options, swept leaves, chunk size and parameter shapes, so new values
-    never recompile. On CPU the stage solves are vectorised across the batch, and several
-    CPU devices in one process factorise member by member (they share its thread pool);
-    see `jaxphal._linalg`."""
+    of time per options, swept parameters, chunk size and parameter shapes, through the
+    cache (`jaxphal._cache`), so new values never recompile and a repeat run loads them.
+    On CPU the stage solves are vectorised across the batch, and several CPU devices in
+    one process factorise member by member (they share its thread pool); see
+    `jaxphal._linalg`."""
+    from . import _cache
+
     local = [d for d in devices if d.process_index == jax.process_index()]
     batching = ("vmap" if devices[0].platform != "cpu" else
                 "cpu-memberwise" if len(local) > 1 else "cpu")
-    key = (config.options, leaves, keep, tuple(local), per_device, batching,
-           jax.tree_util.tree_structure(config.params),
-           tuple((x.shape, x.dtype) for x in jax.tree_util.tree_leaves(config.params)))
-    if key in _COMPILED:
-        return _COMPILED[key], 0.0
-    kernel = _kernel(config.options, leaves, keep, batching)
+    kernel = _kernel(config.options, names, keep, batching)
     t0 = time.perf_counter()
     exes = {}
     for d in local:
         on = SingleDeviceSharding(d)
         spec = jax.tree_util.tree_map(
             lambda x, on=on: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=on), config.params)
-        block = jax.ShapeDtypeStruct((per_device, len(leaves)), jnp.float64, sharding=on)
-        exes[d] = kernel.lower(spec, block).compile()
-    _COMPILED[key] = exes
+        block = jax.ShapeDtypeStruct((per_device, len(names)), jnp.float64, sharding=on)
+        exes[d] = _cache.compiled("sweep", kernel, (spec, block),
+                                  static=(config.options, names, keep, batching))
     return exes, time.perf_counter() - t0
 
 
@@ -235,7 +208,9 @@ def sweep(
     from .files import write_atomic, write_json
 
     grid = {p: np.asarray(v, dtype=float).ravel() for p, v in grid.items()}
-    leaves = [_setter(config.params, p) for p in grid]
+    names = tuple(grid)
+    for name in names:  # a ConfigError naming the parameter, before anything compiles
+        get_param(config.params, name)
     values = members(grid, zipped)
     n = len(next(iter(values.values())))
     devices = list(jax.devices()) if devices is None else list(devices)
@@ -274,7 +249,7 @@ def sweep(
             write_json(manifest, {"fingerprint": fp, "members": n, "zip": zipped,
                                   "chunk_per_device": per_device, "devices": n_dev,
                                   "grid": {k: v.tolist() for k, v in grid.items()}})
-    exes, compile_s = _compiled(config, tuple(leaves), keep_trajectories, tuple(devices),
+    exes, compile_s = _compiled(config, names, keep_trajectories, tuple(devices),
                                 per_device)
     params = {d: jax.device_put(config.params, d) for d in exes}
     rows: list[dict] = [None] * n_chunks

@@ -3,14 +3,15 @@
 Sections (``--only``):
 - ``startup``: `jaxphal simulate` with figures and GIF in a fresh process, first with an
   empty compile cache and then again, phase by phase;
-- ``simulate``: one warm 60 s flexion solve and its compile time, next to the test
-  suite's NumPy/SciPy reference (tests/reference.py) at the same tolerances;
+- ``simulate``: one warm 60 s flexion solve and its compile time with Rodas4 and with
+  Kvaerno5, next to the test suite's NumPy/SciPy reference (tests/reference.py, source
+  checkouts) at the same tolerances;
 - ``grad``: forward- and reverse-mode gradients of the 60 s flexion loss with respect to
   K_P and R_D, as multiples of one forward solve, with compile times (JAX's tracing and
   lowering, and XLA's compile, apart);
 - ``sweep``: warm vmapped sweeps of 64 and 256 members in sims/s on one device and on
-  all (`jaxphal bench` makes one CPU device per core), with the config's solver and
-  with Rodas4, next to a Python loop over `simulate` (each solver) and the SciPy
+  all (`jaxphal bench` makes one CPU device per core), with Kvaerno5 and with Rodas4,
+  next to a Python loop over `simulate` (each solver) and the SciPy
   reference, with peak memory;
 - ``env`` (added by the CLI from `jaxphal.envs.bench`): env steps/s of one Gymnasium env,
   a 64-env vector env and 256 JAX-native envs stepped inside `lax.scan`.
@@ -112,37 +113,43 @@ def bench_startup(args) -> dict:
 
 
 def bench_simulate(args) -> dict:
-    from ._solve import _solve_jit
+    """Warm solve and compile (not cached) of each solver, with and without the energy
+    ledger, timed in rounds, next to the SciPy reference."""
+    from ._solve import _solve_for
 
     cfg = load_config(args.config)
-    rows = {}
-    for label, energy in (("jaxphal (dynamics only)", False), ("jaxphal (+ energy ledger)", True)):
-        opts = dataclasses.replace(cfg.options, energy=energy)
-        t0 = time.perf_counter()
-        compiled = _solve_jit.lower(cfg.params, opts, False).compile()
-        compile_s = time.perf_counter() - t0
-        traj = compiled(cfg.params, opts, False)
-        warm = best_of(lambda: compiled(cfg.params, opts, False), args.repeats)
-        rows[label] = {
-            "warm_s": warm, "compile_s": compile_s,
-            "steps": int(traj.stats.num_steps), "accepted": int(traj.stats.num_accepted),
-            "rejected": int(traj.stats.num_rejected),
-        }
+    rows, calls = {}, {}
+    for solver in ("rodas4", "kvaerno5"):
+        for energy in (False, True):
+            opts = dataclasses.replace(cfg.options, solver=solver, energy=energy)
+            label = f"jaxphal {solver} ({'+ energy ledger' if energy else 'dynamics only'})"
+            t0 = time.perf_counter()
+            compiled = _solve_for(opts).lower(cfg.params).compile()
+            compile_s = time.perf_counter() - t0
+            traj = compiled(cfg.params)
+            calls[label] = lambda c=compiled: c(cfg.params)
+            rows[label] = {
+                "compile_s": compile_s, "steps": int(traj.stats.num_steps),
+                "accepted": int(traj.stats.num_accepted),
+                "rejected": int(traj.stats.num_rejected),
+            }
+    for label, warm in best_of_each(calls, args.repeats).items():
+        rows[label]["warm_s"] = warm
     if not args.skip_reference:
         for method, warm in reference_times(args.config, cfg.options,
                                             max(1, args.repeats // 2)).items():
             rows[f"SciPy reference ({method})"] = {"warm_s": warm}
-    base = rows["jaxphal (dynamics only)"]["warm_s"]
+    base = rows["jaxphal rodas4 (dynamics only)"]["warm_s"]
     print(f"\n== simulate: {args.config}, t_end = {cfg.options.t_end:g} s, "
           f"rtol = {cfg.options.rtol:g}, atol = {cfg.options.atol:g}, best of {args.repeats}")
-    print(f"{'':30s} {'warm [s]':>10s} {'compile [s]':>12s} {'steps (acc/rej)':>16s} "
-          f"{'ratio':>8s}")
+    print(f"{'':38s} {'warm [s]':>10s} {'compile [s]':>12s} {'steps (acc/rej)':>16s} "
+          f"{'x rodas4':>9s}")
     for label, r in rows.items():
         steps = f"{r['steps']} ({r['accepted']}/{r['rejected']})" if "steps" in r else "-"
         comp = f"{r['compile_s']:.1f}" if "compile_s" in r else "-"
         r["ratio_vs_jaxphal"] = r["warm_s"] / base
-        print(f"{label:30s} {r['warm_s']:10.3f} {comp:>12s} {steps:>16s} "
-              f"{r['ratio_vs_jaxphal']:7.1f}x")
+        print(f"{label:38s} {r['warm_s']:10.3f} {comp:>12s} {steps:>16s} "
+              f"{r['ratio_vs_jaxphal']:8.1f}x")
     return rows
 
 
@@ -154,16 +161,21 @@ def bench_grad(args) -> dict:
     from . import _metrics
     from ._config import set_param
     from ._grad import rollout
+    from ._solve import resolved, solve
 
     cfg = load_config(args.config, ["sim.energy=false"])
 
     def loss(theta, mode):
         p = set_param(set_param(cfg.params, "controller.kp", theta[0]), "controller.rd", theta[1])
+        if mode is None:  # a plain forward solve: the default solver of `simulate`
+            return _metrics.tracking_mse_mm2(solve(p, cfg.options, throw=False))
         return _metrics.tracking_mse_mm2(rollout(p, cfg.options, mode=mode))
 
     theta = jnp.array([float(cfg.params.controller.kp), float(cfg.params.controller.rd)])
+    solver = resolved(cfg.options, differentiated=True).solver
     fns = {
-        "loss (forward solve)": jax.jit(lambda th: loss(th, "reverse")),
+        f"loss (forward solve, {solver})": jax.jit(lambda th: loss(th, "reverse")),
+        f"loss ({resolved(cfg.options, False).solver}, as simulate)": jax.jit(lambda th: loss(th, None)),
         "forward-mode gradient (jacfwd)": jax.jit(jax.jacfwd(lambda th: loss(th, "forward"))),
         "reverse-mode gradient (grad)": jax.jit(jax.grad(lambda th: loss(th, "reverse"))),
     }
@@ -179,14 +191,14 @@ def bench_grad(args) -> dict:
                         args.repeats)
     for label, t in warm.items():
         rows[label]["warm_s"] = t
-    base = rows["loss (forward solve)"]["warm_s"]
+    base = rows[f"loss (forward solve, {solver})"]["warm_s"]
     print(f"\n== grad: d tracking_mse_mm2 / d (K_P, R_D), {args.config}, best of {args.repeats}")
-    print(f"{'':34s} {'warm [s]':>10s} {'compile [s]':>12s} {'(JAX + XLA)':>14s} "
+    print(f"{'':38s} {'warm [s]':>10s} {'compile [s]':>12s} {'(JAX + XLA)':>14s} "
           f"{'x forward solve':>16s}")
     for label, r in rows.items():
         r["ratio_vs_solve"] = r["warm_s"] / base
         split = f"{r['jax_s']:.1f} + {r['xla_compile_s']:.1f}"
-        print(f"{label:34s} {r['warm_s']:10.3f} {r['compile_s']:12.1f} {split:>14s} "
+        print(f"{label:38s} {r['warm_s']:10.3f} {r['compile_s']:12.1f} {split:>14s} "
               f"{r['ratio_vs_solve']:15.2f}x")
     return rows
 
@@ -194,7 +206,7 @@ def bench_grad(args) -> dict:
 def bench_sweep(args) -> dict:
     """Warm sweeps of 64 and 256 members over K_P (one compiled chunk per size) on one
     device and on all of them, and a Python loop over `simulate` (on one device), with
-    the config's solver and with Rodas4, next to the SciPy reference, in sims/s; each
+    Kvaerno5 and with Rodas4, next to the SciPy reference, in sims/s; each
     solver's sweeps and loop are timed in rounds (`best_of_each`)."""
     import numpy as np
 
@@ -208,14 +220,14 @@ def bench_sweep(args) -> dict:
     device_sets = dict.fromkeys((all_devices[:1], all_devices))
     rows = {}
     bump = itertools.count(1)  # every warm sweep gets new values: they never recompile
-    for solver in dict.fromkeys((base.options.solver, "rodas4")):
+    for solver in ("kvaerno5", "rodas4"):
         cfg = load_config(args.config, ["sim.energy=false", f"solver.name={solver}"])
         timed = {}  # label -> (members, call), timed in rounds below
         for devices in device_sets:
             for n in (64, 256):
                 kps = np.geomspace(kp / 3, kp * 3, n)
                 first = sweep(cfg, {"controller.kp": kps}, devices=devices)
-                exes = _compiled(cfg, (("controller.kp", ()),), False, devices,
+                exes = _compiled(cfg, ("controller.kp",), False, devices,
                                  first.summary["chunk_per_device"])[0]
                 mem = next(iter(exes.values())).memory_analysis()  # per device
                 steps = first.table["steps"]
@@ -253,7 +265,7 @@ def bench_sweep(args) -> dict:
         rss = f"{r['peak_rss_mb']:.0f}" if "peak_rss_mb" in r else "-"
         print(f"{label:38s} {r['sims_per_s']:8.2f} {r['warm_s']:9.2f} {comp:>12s} {steps:>11s} "
               f"{rss:>22s}")
-    for solver in dict.fromkeys((base.options.solver, "rodas4")):
+    for solver in ("kvaerno5", "rodas4"):
         for devices in device_sets:
             tag = f"sweep {solver}, {len(devices)} dev,"
             best = max(r["sims_per_s"] for k, r in rows.items() if k.startswith(tag))

@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import functools
+import os
 import pathlib
+import tempfile
 
 import jax
 import numpy as np
@@ -12,6 +14,8 @@ import pytest
 import jaxphal as jp
 
 jax.config.update("jax_enable_x64", True)
+# Compiled programs go to a cache of this session's own, never the user's.
+os.environ["JAXPHAL_CACHE_DIR"] = tempfile.mkdtemp(prefix="jaxphal-test-cache-")
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 CONFIGS = ROOT / "configs"
