@@ -24,10 +24,11 @@ import math
 import equinox as eqx
 import jax
 import jax.numpy as jnp
-from jaxtyping import Array, Bool, Float, Int, PRNGKeyArray
+from jaxtyping import Array, Float, Int, PRNGKeyArray
 
 import jaxphal
-from jaxphal import Params, plant as phys
+from jaxphal import Params
+from jaxphal import plant as phys
 
 from . import _tasks as tasks
 

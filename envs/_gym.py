@@ -51,6 +51,15 @@ def _make(task: str, params, overrides):
     return env, params
 
 
+def _compiled(name: str, fn, args, env, num_envs: int = 0):
+    """`fn` compiled for `args` through jaxphal's cache of compiled programs: every env
+    instance of the same task, options and shapes shares one executable, in this process
+    and (where it holds no host callback) in the next."""
+    from jaxphal.cache import compiled
+
+    return compiled(f"env_{name}", jax.jit(fn), args, static=(repr(env), num_envs))
+
+
 class PhalangeGymEnv(gym.Env):
     """One functional env behind the Gymnasium API (`gymnasium.make("jaxphal/...-v0")`).
 
@@ -68,8 +77,12 @@ class PhalangeGymEnv(gym.Env):
         self.env, self.params = _make(task, params, overrides)
         self.observation_space, self.action_space = _spaces(self.env)
         self.render_mode = render_mode
-        self._reset = jax.jit(self.env.reset)
-        self._step = jax.jit(self.env.step_env)
+        key = jax.random.PRNGKey(0)
+        self._reset = _compiled("reset", self.env.reset, (key, self.params), self.env)
+        state = jax.eval_shape(self.env.reset, key, self.params)[1]
+        action = jax.ShapeDtypeStruct(self.action_space.shape, jnp.float64)
+        self._step = _compiled("step", self.env.step_env, (key, state, action, self.params),
+                               self.env)
         self._key = None
         self.state = None
         self._renderer = None
@@ -134,8 +147,15 @@ class PhalangeVectorEnv(VectorEnv):
         self.observation_space = batch_space(self.single_observation_space, self.num_envs)
         self.action_space = batch_space(self.single_action_space, self.num_envs)
         self.render_mode = None
-        self._reset = jax.jit(jax.vmap(self.env.reset, (0, None)))
-        self._step = jax.jit(self._step_split)
+        key = jax.random.PRNGKey(0)
+        keys = jax.random.split(key, self.num_envs)
+        reset = jax.vmap(self.env.reset, (0, None))
+        self._reset = _compiled("vector_reset", reset, (keys, self.params), self.env,
+                                self.num_envs)
+        state = jax.eval_shape(reset, keys, self.params)[1]
+        actions = jax.ShapeDtypeStruct(self.action_space.shape, jnp.float64)
+        self._step = _compiled("vector_step", self._step_split,
+                               (key, state, actions, self.params), self.env, self.num_envs)
         self._key = None
         self.state = None
 

@@ -17,14 +17,16 @@ joint, which a 10 ms zero-order hold destabilises (see the README).
 
 from __future__ import annotations
 
-from typing import Any, Callable, NamedTuple
+from collections.abc import Callable
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
 
 from jaxphal import plant as phys
 
-from . import _env, _tasks as tasks
+from . import _env
+from . import _tasks as tasks
 
 
 class Policy(NamedTuple):

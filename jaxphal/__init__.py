@@ -31,7 +31,7 @@ _EXPORTS = {
     "SweepResult": "_sweep", "sweep": "_sweep",
     "desired_angle": "_paths", "desired_tip": "_paths",
 }
-_SUBMODULES = ("plant", "files", "bench", "envs", "train")
+_SUBMODULES = ("plant", "files", "cache", "bench", "envs", "train")
 __all__ = ["Config", "ConfigError", "Controller", "Drive", "Energy", "Joint", "MTU",
     "Options", "Params", "Path", "Phalange", "RESULTS", "SimulationError", "Stats",
     "SweepResult", "Trajectory", "case_names", "case_path", "desired_angle", "desired_tip",

@@ -5,7 +5,7 @@ The application layer: the one module that drives the core, `jaxphal.envs` and
 stderr, `jaxphal: error: ...`, and exit status 2; a failed solve with exit status 1.
 Outputs are staged and renamed into place, so a run that fails leaves no partial files,
 and a rerun removes what an earlier run wrote and this one did not.
-Compiled solves come from the cache (`jaxphal._cache`); commands run with
+Compiled solves come from the cache (`jaxphal.cache`); commands run with
 ``EQX_ON_ERROR=nan`` unless it is set, so their solves hold no host callbacks and can be
 cached (failures are reported through the solver's result code, never as silent NaNs).
 """
@@ -113,11 +113,11 @@ def summary(traj, config, timings: dict) -> dict:
     import jax
     import numpy as np
 
-    from . import _cache
+    from . import cache
     from ._solve import resolved, status
     from .files import versions
 
-    values = _cache.compiled("summary", jax.jit(_summary_values), (traj,), static=config.options)(traj)
+    values = cache.compiled("summary", jax.jit(_summary_values), (traj,), static=config.options)(traj)
     values = {k: np.asarray(v).tolist() for k, v in values.items()}
     out = {
         "case": config.params.path.kind,
@@ -393,14 +393,14 @@ def cmd_evaluate(args) -> int:
 
 
 def cmd_cache(args) -> int:
-    from . import _cache
+    from . import cache
 
-    directory = _cache.cache_dir()
+    directory = cache.cache_dir()
     if directory is None:
         print("the disk cache is off (JAXPHAL_CACHE_DIR=off)")
         return 0
     if args.clear:
-        print(f"removed {_cache.clear()} compiled program(s) from {directory}")
+        print(f"removed {cache.clear()} compiled program(s) from {directory}")
         return 0
     entries = list(directory.glob("*.jaxexe")) if directory.exists() else []
     size = sum(e.stat().st_size for e in entries) / 2**20

@@ -10,6 +10,7 @@ at the start or `ZERO_SCALE` (1 mm for offsets) if they all start at zero.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 from collections.abc import Mapping, Sequence
 
@@ -20,6 +21,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import _metrics
+from . import cache
 from ._config import SCHEMA, ConfigError, get_param, set_param
 from ._params import Config, Options, Params
 from ._solve import Trajectory, solve
@@ -104,7 +106,8 @@ class ParamSpace:
     scales: tuple[float, ...]
 
     @classmethod
-    def build(cls, params: Params, paths: Sequence[str]) -> ParamSpace:
+    def build(cls, params: Params, paths: Sequence[str], raw: bool = False) -> ParamSpace:
+        """Log space for positive parameters, scaled otherwise; `raw`: z = theta."""
         if not paths:
             raise ConfigError("--wrt: name at least one parameter")
         shapes, log, scales = [], [], []
@@ -113,14 +116,19 @@ class ParamSpace:
             section, key = path.split(".")
             positive = SCHEMA[section][key].check in (">0", ">=0") and (value > 0).all()
             shapes.append(value.shape)
-            log.append(bool(positive))
+            log.append(bool(positive) and not raw)
             mag = float(np.abs(value).max()) if value.size else 0.0
-            scales.append(1.0 if positive else (mag or ZERO_SCALE))
+            scales.append(1.0 if positive or raw else (mag or ZERO_SCALE))
         return cls(tuple(paths), tuple(shapes), tuple(log), tuple(scales))
 
     @property
     def size(self) -> int:
         return sum(math.prod(s) for s in self.shapes)
+
+    @property
+    def offsets(self) -> list[int]:
+        """Where each parameter's entries start in z, after the first (for `jnp.split`)."""
+        return list(np.cumsum([math.prod(s) for s in self.shapes])[:-1])
 
     def to_z(self, params: Params) -> jax.Array:
         parts = []
@@ -152,27 +160,62 @@ def choose_mode(mode: str, n: int) -> str:
     return mode
 
 
+@functools.cache
+def _terms_fn(options: Options, objective: Objective):
+    return jax.jit(lambda params: objective.terms(rollout(params, options)))
+
+
 def loss_scales(config: Config, objective: Objective) -> dict | None:
     """Each loss term at `config` (the normalisers of a normalised objective)."""
     if not objective.normalise:
         return None
-    traj = jax.jit(lambda p: rollout(p, config.options))(config.params)
-    scales = {k: float(v) for k, v in objective.terms(traj).items()}
+    args = (config.params,)
+    exe = cache.compiled("loss_terms", _terms_fn(config.options, objective), args,
+                         static=(config.options, objective))
+    scales = {k: float(v) for k, v in exe(*args).items()}
     for k, v in scales.items():
         if not (v > 0 and math.isfinite(v)):
             raise ConfigError(f"--loss: {k} is {v} at the start; cannot normalise by it")
     return scales
 
 
-def objective_fn(config: Config, space: ParamSpace, objective: Objective, mode: str, scales):
-    """z -> (J, terms), for `jax.jit` and `jax.value_and_grad`/`jax.jacfwd`."""
+def _scales_arg(scales) -> dict:
+    """Normalisers as a traced argument ({} for none), so new ones never recompile."""
+    return {k: jnp.asarray(v, jnp.float64) for k, v in (scales or {}).items()}
 
-    def fn(z):
-        traj = rollout(space.apply(config.params, z), config.options, mode=mode)
+
+def objective_fn(options: Options, space: ParamSpace, objective: Objective, mode: str):
+    """(z, params, scales) -> (J, terms), for `jax.value_and_grad`/`jax.jacfwd` in z."""
+
+    def fn(z, params, scales):
+        traj = rollout(space.apply(params, z), options, mode=mode)
         terms = objective.terms(traj)
         return objective.combine(terms, scales), terms
 
     return fn
+
+
+@functools.cache
+def _gradient_fn(options: Options, space: ParamSpace, objective: Objective, mode: str):
+    """jit((z, params, scales) -> (J, dJ/dz, terms)) in the AD mode `mode`."""
+    fn = objective_fn(options, space, objective, mode)
+    if mode == "forward":
+        def value_grad(z, params, scales):
+            grad, terms = jax.jacfwd(fn, has_aux=True)(z, params, scales)
+            return objective.combine(terms, scales), grad, terms
+    else:
+        def value_grad(z, params, scales):
+            (value, terms), grad = jax.value_and_grad(fn, has_aux=True)(z, params, scales)
+            return value, grad, terms
+    return jax.jit(value_grad)
+
+
+def compiled_gradient(config: Config, space: ParamSpace, objective: Objective, mode: str, scales):
+    """The compiled (z, params, scales) -> (J, dJ/dz, terms) for `config`, through the
+    cache of compiled programs (`jaxphal.cache`)."""
+    args = (space.to_z(config.params), config.params, _scales_arg(scales))
+    return cache.compiled(f"gradient_{mode}", _gradient_fn(config.options, space, objective, mode),
+                          args, static=(config.options, space, objective, mode))
 
 
 def value_and_grad(config: Config, wrt: Sequence[str], objective: Objective, mode: str = "auto"):
@@ -182,23 +225,13 @@ def value_and_grad(config: Config, wrt: Sequence[str], objective: Objective, mod
     Forward mode (`jax.jacfwd`) for up to FORWARD_MAX_PARAMS numbers, else reverse.
     """
     config = Config(config.params, dataclasses.replace(config.options, energy=False))
-    space = ParamSpace.build(config.params, wrt)
+    space = ParamSpace.build(config.params, wrt, raw=True)
     mode = choose_mode(mode, space.size)
     scales = loss_scales(config, objective)
-
-    def of_theta(thetas):
-        params = config.params
-        for path, value in zip(space.paths, thetas):
-            params = set_param(params, path, value)
-        terms = objective.terms(rollout(params, config.options, mode=mode))
-        return objective.combine(terms, scales), terms
-
-    thetas = [get_param(config.params, path) for path in space.paths]
-    if mode == "forward":
-        grads, terms = eqx.filter_jit(jax.jacfwd(of_theta, has_aux=True))(thetas)
-        value = objective.combine(terms, scales)
-    else:
-        (value, terms), grads = eqx.filter_jit(jax.value_and_grad(of_theta, has_aux=True))(thetas)
+    z = space.to_z(config.params)
+    value, grad, terms = compiled_gradient(config, space, objective, mode, scales)(
+        z, config.params, _scales_arg(scales))
+    grads = [g.reshape(shape) for g, shape in zip(jnp.split(grad, space.offsets), space.shapes)]
     return value, dict(zip(space.paths, grads)), mode, terms
 
 
@@ -212,6 +245,10 @@ def _names(space: ParamSpace) -> list[str]:
         else:
             names += [f"{path}[{','.join(map(str, np.unravel_index(i, shape)))}]" for i in range(n)]
     return names
+
+
+# What `tune` (and `jaxphal tune`) writes into its output directory.
+TUNE_OUTPUTS = ("history.csv", "best.toml", "summary.json", "loss_curve.png", "tip_paths.png")
 
 
 def tune(
@@ -238,7 +275,7 @@ def tune(
     from tqdm import tqdm
 
     from ._config import dumps
-    from .files import csv_text, write_atomic, write_json
+    from .files import clear_outputs, csv_text, write_atomic, write_json
 
     if steps < 1:
         raise ConfigError(f"--steps: must be >= 1, got {steps}")
@@ -248,21 +285,13 @@ def tune(
     space = ParamSpace.build(work.params, wrt)
     mode = choose_mode(mode, space.size)
     scales = loss_scales(work, objective)
-    fn = objective_fn(work, space, objective, mode, scales)
-    if mode == "forward":
-        jac = jax.jacfwd(fn, has_aux=True)
+    gradient = compiled_gradient(work, space, objective, mode, scales)
+    scales_arg = _scales_arg(scales)
 
-        def step_fn(z):
-            grad, terms = jac(z)
-            return objective.combine(terms, scales), terms, grad
-    else:
-        vg = jax.value_and_grad(fn, has_aux=True)
+    def step_fn(z):
+        value, grad, terms = gradient(z, work.params, scales_arg)
+        return value, terms, grad
 
-        def step_fn(z):
-            (value, terms), grad = vg(z)
-            return value, terms, grad
-
-    step_fn = eqx.filter_jit(step_fn)
     opt = optax.chain(optax.clip_by_global_norm(clip), optax.adam(lr))
     z = space.to_z(work.params)
     state = opt.init(z)
@@ -275,6 +304,7 @@ def tune(
         return np.concatenate([np.ravel(np.asarray(v)) for v in space.values(z)])
 
     out = _ensure_dir(out)
+    clear_outputs(out, TUNE_OUTPUTS)  # nothing of an earlier run survives
     bar = tqdm(range(steps), desc="tune", disable=not progress)
     for step in bar:
         try:

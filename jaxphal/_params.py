@@ -3,7 +3,7 @@
 Every physical number is a float64 array leaf, so a parameter set can be swept with
 `jax.vmap` and differentiated with no recompilation. Discrete choices (trajectory kind,
 solver, save grid, number of MTUs via array shapes) are static.
-Units are SI (m, kg, s, N, rad); the reference values are in `configs/` and MODEL.md.
+Units are SI (m, kg, s, N, rad); the reference values are in `configs/` and docs/model.md.
 """
 
 from __future__ import annotations

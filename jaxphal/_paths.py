@@ -1,4 +1,4 @@
-"""Desired tip motion of the virtual phalange (paper Sec. 3, eqs. 24-28; MODEL.md Sec. 4)."""
+"""Desired tip motion of the virtual phalange (paper Sec. 3, eqs. 24-28; docs/model.md Sec. 4)."""
 
 from __future__ import annotations
 

@@ -19,7 +19,8 @@ components; the Hermite cubic only uses values on the smooth solution.
 
 from __future__ import annotations
 
-from typing import Callable, ClassVar
+from collections.abc import Callable
+from typing import ClassVar
 
 import diffrax as dfx
 import equinox as eqx
@@ -199,8 +200,9 @@ def ros2(f, t0, y0, dt, n_sub: int, kinks=(), flag_iters: int = 2):
     are taken taut once (q -> max(q, tiny) leaves f unchanged to first order and puts
     each max() on its sloped side), the rest A of W is factorised once, and every stage
     picks its own slack/taut flags m (taut where q + h k_q > 0, q taken at the stage's
-    argument y_n or y_n + h k1, iterated `flag_iters` times) and solves (A - gamma h C diag(m) E^T) k = r by the Woodbury identity: one
-    k x k solve per flag pattern. The flags change stability, not the order.
+    argument y_n or y_n + h k1, iterated `flag_iters` times) and solves
+    (A - gamma h C diag(m) E^T) k = r by the Woodbury identity: one k x k solve per flag
+    pattern. The flags change stability, not the order.
     """
     h = dt / n_sub
     gh = _GAMMA_ROS2 * h

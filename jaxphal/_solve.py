@@ -227,7 +227,7 @@ def solve(
 
     blocks, block_field = causal_blocks(state0)
     # Concrete (NumPy), so diffrax checks the save grid at trace time: no host callback
-    # in the compiled solve, which can then be serialised and cached (`jaxphal._cache`).
+    # in the compiled solve, which can then be serialised and cached (`jaxphal.cache`).
     ts = np.linspace(0.0, options.t_end, options.n_save)
     controller = dfx.PIDController(
         rtol=options.rtol,
@@ -355,7 +355,7 @@ def simulate(config: Config, *, throw: bool = True, progress: bool = False) -> T
 
     Jit-compiled; composes with `jax.jit`, `jax.vmap` and `jax.grad` (the parameters
     are traced, the options static). Called with concrete parameters, it runs the
-    compiled solve for `config.options` from the cache (`jaxphal._cache`: memory, then
+    compiled solve for `config.options` from the cache (`jaxphal.cache`: memory, then
     disk), compiling it on first use. A failed solve raises `SimulationError` (or, under
     a transformation, an `eqx.error_if` runtime error); `throw=False` returns it with
     `stats.result` set instead. `progress=True` shows a tqdm bar (not cached: the bar
@@ -371,10 +371,10 @@ def simulate(config: Config, *, throw: bool = True, progress: bool = False) -> T
 
 def compiled_solve(config: Config, timings: dict | None = None):
     """The compiled `solve(params, config.options, throw=False)` for parameters shaped
-    like `config.params`, through the cache (`timings`: see `jaxphal._cache.compiled`)."""
-    from . import _cache
+    like `config.params`, through the cache (`timings`: see `jaxphal.cache.compiled`)."""
+    from . import cache
 
-    return _cache.compiled("solve", _solve_for(config.options), (config.params,),
+    return cache.compiled("solve", _solve_for(config.options), (config.params,),
                            static=config.options, timings=timings)
 
 

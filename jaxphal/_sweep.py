@@ -121,11 +121,11 @@ def _kernel(options, names, keep: bool, batching: str):
 def _compiled(config: Config, names: tuple, keep: bool, devices: tuple, per_device: int):
     """({device: executable} for this process's devices, compile seconds): compiled ahead
     of time per options, swept parameters, chunk size and parameter shapes, through the
-    cache (`jaxphal._cache`), so new values never recompile and a repeat run loads them.
+    cache (`jaxphal.cache`), so new values never recompile and a repeat run loads them.
     On CPU the stage solves are vectorised across the batch, and several CPU devices in
     one process factorise member by member (they share its thread pool); see
     `jaxphal._linalg`."""
-    from . import _cache
+    from . import cache
 
     local = [d for d in devices if d.process_index == jax.process_index()]
     batching = ("vmap" if devices[0].platform != "cpu" else
@@ -138,7 +138,7 @@ def _compiled(config: Config, names: tuple, keep: bool, devices: tuple, per_devi
         spec = jax.tree_util.tree_map(
             lambda x, on=on: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=on), config.params)
         block = jax.ShapeDtypeStruct((per_device, len(names)), jnp.float64, sharding=on)
-        exes[d] = _cache.compiled("sweep", kernel, (spec, block),
+        exes[d] = cache.compiled("sweep", kernel, (spec, block),
                                   static=(config.options, names, keep, batching))
     return exes, time.perf_counter() - t0
 

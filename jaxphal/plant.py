@@ -14,7 +14,7 @@ Jacobian per interval (`jaxphal._rosenbrock.ros2`). Pure and jit-/vmap-able:
 
 from __future__ import annotations
 
-from typing import Callable
+from collections.abc import Callable
 
 import equinox as eqx
 import jax
@@ -24,7 +24,14 @@ from jax.flatten_util import ravel_pytree
 from jaxtyping import Array, Float
 
 from ._dynamics import (
-    Body, Muscles, _kinematics, _point, actuated_real, driven_virtual, initial_state, tendons,
+    Body,
+    Muscles,
+    _kinematics,
+    _point,
+    actuated_real,
+    driven_virtual,
+    initial_state,
+    tendons,
 )
 from ._params import Params
 from ._rosenbrock import ros2

@@ -1,4 +1,4 @@
-"""Independent NumPy + SciPy reference implementation of MODEL.md.
+"""Independent NumPy + SciPy reference implementation of the model in docs/model.md.
 
 Written apart from the JAX package and not importing it: it reads the TOML config
 itself, keeps its own flat state layout, and integrates with `scipy.integrate.solve_ivp`

@@ -16,9 +16,9 @@ import optimistix as optx
 import pytest
 from gymnasium.utils.env_checker import check_env
 
-from jaxphal import envs
 import jaxphal as jp
 from conftest import config_path
+from jaxphal import envs
 from jaxphal import plant as phys
 from jaxphal.envs import policies
 

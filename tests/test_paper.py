@@ -1,4 +1,4 @@
-"""The paper's qualitative results (MODEL.md Sec. 9) as assertions on the shipped cases."""
+"""The paper's qualitative results (docs/model.md Sec. 9) as assertions on the shipped cases."""
 
 import numpy as np
 import pytest
