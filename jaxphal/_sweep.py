@@ -210,7 +210,10 @@ def sweep(
     grid = {p: np.asarray(v, dtype=float).ravel() for p, v in grid.items()}
     names = tuple(grid)
     for name in names:  # a ConfigError naming the parameter, before anything compiles
-        get_param(config.params, name)
+        shape = jnp.shape(get_param(config.params, name))
+        if shape:
+            raise ConfigError(f"--grid {name}: {name} has shape {shape}; sweep one entry, "
+                              f"e.g. {name}[{','.join('0' * len(shape))}]")
     values = members(grid, zipped)
     n = len(next(iter(values.values())))
     devices = list(jax.devices()) if devices is None else list(devices)

@@ -171,3 +171,46 @@ def test_config_round_trip(tmp_path):
         for a, b in zip(*(np.asarray(x) for x in (cfg.params.mtu.insertions, again.params.mtu.insertions))):
             assert np.array_equal(a, b)
         assert jp.to_dict(again) == jp.to_dict(cfg)
+
+
+def test_cases_by_name_from_any_directory(capsys, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)  # no configs/ here: the cases are package data
+    assert main(["cases"]) == 0
+    listed = [line.split()[0] for line in capsys.readouterr().out.splitlines()]
+    assert listed == jp.case_names() == ["adduction", "circumduction", "flexion", "flexion_fast"]
+    assert jp.load_config("flexion").options == jp.load_config(FLEX).options
+    code, err = _run(capsys, "simulate", "flexon", "-q")
+    assert code == 2
+    _one_line_error(err, "flexon: no such config file or case; cases: adduction, circumduction")
+
+
+def test_rerun_leaves_no_stale_files(tmp_path):
+    """A rerun with fewer outputs (no GIF, then no figures) removes what the earlier run
+    wrote, and leaves files it does not own alone."""
+    out = tmp_path / "out"
+    argv = ["simulate", FLEX, "--out", str(out), "-q", "--set", "sim.t_end=2.0"]
+    assert main(argv) == 0
+    assert (out / "figures" / "animation.gif").exists()
+    (out / "notes.txt").write_text("mine")
+    assert main([*argv, "--no-gif"]) == 0
+    assert (out / "figures" / "postures.png").exists()
+    assert not (out / "figures" / "animation.gif").exists()
+    assert main([*argv, "--no-figures"]) == 0
+    assert sorted(p.name for p in out.rglob("*") if p.is_file()) == [
+        "notes.txt", "summary.json", "trajectory.csv"]
+
+
+@pytest.mark.parametrize("argv, key", [
+    (["train", "--out", "x", "--eval-episodes", "-1"], "--eval-episodes: must be >= 0"),
+    (["evaluate", "--env", "PhalangeTrack", "--curve", "c.png"], "--curve: needs --checkpoint"),
+    (["simulate", FLEX, "--bogus"], "unrecognized arguments: --bogus"),
+])
+def test_train_evaluate_and_parser_errors_are_one_line(capsys, tmp_path, monkeypatch, argv, key):
+    monkeypatch.chdir(tmp_path)
+    try:
+        code = main(argv)
+    except SystemExit as e:  # argparse's own errors exit from the parser
+        code = e.code
+    assert code == 2
+    _one_line_error(capsys.readouterr().err, key)
+    assert list(tmp_path.iterdir()) == []
