@@ -120,6 +120,6 @@ def load(path: str | Path) -> tuple[ActorCritic, dict]:
 
 def as_policy(model: ActorCritic):
     """The trained agent (mean action) as an `envs.policies.Policy`."""
-    from envs.policies import Policy
+    from jaxphal.envs.policies import Policy
 
     return Policy(lambda params: (), lambda key, ps, obs, s, params: (model.act(obs), ps), "ppo")
