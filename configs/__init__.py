@@ -2,4 +2,3 @@
 
 if __name__ != "jaxphal.configs":  # the checkout's configs/ is installed as jaxphal.configs
     raise ImportError(f"import jaxphal.configs, not {__name__} (one copy of every module)")
-

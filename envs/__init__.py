@@ -12,13 +12,35 @@ if __name__ != "jaxphal.envs":  # the checkout's envs/ is installed as jaxphal.e
 
 import jaxphal
 
-from ._env import ENVS, OBS_SIZE, REASONS, EnvParams, EnvState, PhalangeEnv, PhalangeReach, PhalangeTrack, settle
+from ._env import (
+    ENVS,
+    OBS_SIZE,
+    REASONS,
+    EnvParams,
+    EnvState,
+    PhalangeEnv,
+    PhalangeReach,
+    PhalangeTrack,
+    settle,
+)
 from ._gym import PhalangeGymEnv, PhalangeVectorEnv, reset_key
 from ._tasks import KIND_NAMES, Task
 
 __all__ = [
-    "ENVS", "IDS", "KIND_NAMES", "OBS_SIZE", "REASONS", "EnvParams", "EnvState", "PhalangeEnv",
-    "PhalangeGymEnv", "PhalangeReach", "PhalangeTrack", "PhalangeVectorEnv", "Task", "reset_key",
+    "ENVS",
+    "IDS",
+    "KIND_NAMES",
+    "OBS_SIZE",
+    "REASONS",
+    "EnvParams",
+    "EnvState",
+    "PhalangeEnv",
+    "PhalangeGymEnv",
+    "PhalangeReach",
+    "PhalangeTrack",
+    "PhalangeVectorEnv",
+    "Task",
+    "reset_key",
     "settle",
 ]
 

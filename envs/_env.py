@@ -61,7 +61,7 @@ class EnvParams(eqx.Module):
     error_cap: Float[Array, ""]
     max_force: Float[Array, ""]  # [N] SE force above which the state has diverged
     max_slack: Float[Array, ""]  # [m] SE slack beyond which the free end has flown off
-    length_range: Float[Array, "2"]  # tendon length / upright length must stay inside
+    length_range: Float[Array, 2]  # tendon length / upright length must stay inside
     max_joint: Float[Array, ""]  # [m] displacement of the base O11 from the origin
     ranges: tasks.TrackRanges | tasks.ReachRanges
 
@@ -125,8 +125,15 @@ class PhalangeEnv:
         physics = _default_physics(self.config) if physics is None else physics
         f = lambda x: jnp.asarray(x, dtype=jnp.float64)  # noqa: E731
         values = dict(
-            dt=0.01, horizon=self.default_horizon, f_max=0.05, w_effort=1.0, error_cap=80.0,
-            max_force=1.0, max_slack=0.005, length_range=(0.5, 1.6), max_joint=0.001,
+            dt=0.01,
+            horizon=self.default_horizon,
+            f_max=0.05,
+            w_effort=1.0,
+            error_cap=80.0,
+            max_force=1.0,
+            max_slack=0.005,
+            length_range=(0.5, 1.6),
+            max_joint=0.001,
             ranges=self.default_ranges(),
         )
         unknown = set(overrides) - set(values)
@@ -134,10 +141,12 @@ class PhalangeEnv:
             raise TypeError(f"make_params: unknown parameter {sorted(unknown)[0]!r}")
         values.update(overrides)
         ranges = values.pop("ranges")
-        plant0 = settle(physics, physics.controller.pretension, dt=float(values["dt"]),
-                        n_sub=self.n_sub)
-        return EnvParams(physics=physics, plant0=plant0, ranges=ranges,
-                         **{k: f(v) for k, v in values.items()})
+        plant0 = settle(
+            physics, physics.controller.pretension, dt=float(values["dt"]), n_sub=self.n_sub
+        )
+        return EnvParams(
+            physics=physics, plant0=plant0, ranges=ranges, **{k: f(v) for k, v in values.items()}
+        )
 
     # ------------------------------------------------------------------ spaces
     @property
@@ -156,16 +165,26 @@ class PhalangeEnv:
         r = phys.readout(plant, params.physics)
         n = params.physics.n_mtu
         f_pt = params.physics.controller.pretension
-        state = EnvState(plant, task, jnp.zeros(()), jnp.zeros((), jnp.int32),
-                         jnp.full(n, f_pt) / params.f_max, r.length)
+        state = EnvState(
+            plant,
+            task,
+            jnp.zeros(()),
+            jnp.zeros((), jnp.int32),
+            jnp.full(n, f_pt) / params.f_max,
+            r.length,
+        )
         return self.observe(state, params), state
 
     def step(self, key: PRNGKeyArray, state: EnvState, action, params: EnvParams):
         """`step_env`, then a reset where the episode ended (gymnax auto-reset)."""
-        obs, state_end, reward, terminated, truncated, info = self.step_env(key, state, action, params)
+        obs, state_end, reward, terminated, truncated, info = self.step_env(
+            key, state, action, params
+        )
         obs_reset, state_reset = self.reset(key, params)
         done = terminated | truncated
-        state = jax.tree_util.tree_map(lambda a, b: jax.lax.select(done, a, b), state_reset, state_end)
+        state = jax.tree_util.tree_map(
+            lambda a, b: jax.lax.select(done, a, b), state_reset, state_end
+        )
         info = dict(info, final_observation=obs)
         return jax.lax.select(done, obs_reset, obs), state, reward, terminated, truncated, info
 
@@ -183,12 +202,16 @@ class PhalangeEnv:
         truncated = (t >= params.horizon - 1e-9 * params.dt) & ~terminated
         error_mm = self.tip_error(new, params) * 1e3
         # A diverged plant is kept as it was, so nothing non-finite leaks out.
-        new = jax.tree_util.tree_map(lambda a, b: jnp.where(terminated, a, b),
-                                     eqx.tree_at(lambda s: (s.t, s.steps, s.last_action), state,
-                                                 (t, new.steps, a)), new)
+        new = jax.tree_util.tree_map(
+            lambda a, b: jnp.where(terminated, a, b),
+            eqx.tree_at(lambda s: (s.t, s.steps, s.last_action), state, (t, new.steps, a)),
+            new,
+        )
         effort = jnp.sum(a**2)
         step_cost = jnp.where(terminated, params.error_cap, error_mm) + params.w_effort * effort
-        penalty = jnp.where(terminated, params.error_cap * jnp.maximum(params.horizon - t, 0.0), 0.0)
+        penalty = jnp.where(
+            terminated, params.error_cap * jnp.maximum(params.horizon - t, 0.0), 0.0
+        )
         reward = -(step_cost * params.dt + penalty)
         info = {
             "tip_error_mm": jnp.where(terminated, jnp.nan, error_mm),
@@ -208,17 +231,21 @@ class PhalangeEnv:
     def divergence(self, state: EnvState, params: EnvParams) -> Int[Array, ""]:
         """Index into `REASONS` of the first divergence test the state fails (0: none)."""
         y = state.plant
-        finite = jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in jax.tree_util.tree_leaves(y)]))
+        finite = jnp.all(
+            jnp.stack([jnp.all(jnp.isfinite(x)) for x in jax.tree_util.tree_leaves(y)])
+        )
         safe = jax.tree_util.tree_map(lambda x: jnp.where(finite, x, 0.0), y)
         r = phys.readout(safe, params.physics)
         ratio = r.length / state.rest_length
-        tests = jnp.stack([
-            ~finite,
-            jnp.any(r.f_se > params.max_force),
-            jnp.any(safe.mtu.q_se < -params.max_slack),
-            jnp.any((ratio < params.length_range[0]) | (ratio > params.length_range[1])),
-            jnp.sqrt(jnp.sum(r.base**2)) > params.max_joint,
-        ])
+        tests = jnp.stack(
+            [
+                ~finite,
+                jnp.any(r.f_se > params.max_force),
+                jnp.any(safe.mtu.q_se < -params.max_slack),
+                jnp.any((ratio < params.length_range[0]) | (ratio > params.length_range[1])),
+                jnp.sqrt(jnp.sum(r.base**2)) > params.max_joint,
+            ]
+        )
         return jnp.where(jnp.any(tests), jnp.argmax(tests) + 1, 0).astype(jnp.int32)
 
     def observe(self, state: EnvState, params: EnvParams) -> Float[Array, " obs"]:
@@ -239,13 +266,19 @@ class PhalangeEnv:
         want, want_vel = tasks.desired(state.task, state.t, ph.length)
         preview = [tasks.desired(state.task, state.t + d, ph.length)[0] for d in PREVIEW]
         parts = [
-            r.rot[:, 0], r.rot[:, 1], r.omega / _OMEGA,
-            (r.tip - up) / _POS, r.tip_vel / _VEL,
-            (r.length - state.rest_length) / _LEN, r.length_rate / _LEN_RATE,
+            r.rot[:, 0],
+            r.rot[:, 1],
+            r.omega / _OMEGA,
+            (r.tip - up) / _POS,
+            r.tip_vel / _VEL,
+            (r.length - state.rest_length) / _LEN,
+            r.length_rate / _LEN_RATE,
             r.f_se / params.f_max,
-            (want - up) / _POS, want_vel / _VEL,
+            (want - up) / _POS,
+            want_vel / _VEL,
             *[(p - up) / _POS for p in preview],
-            state.last_action, (state.t / params.horizon)[None],
+            state.last_action,
+            (state.t / params.horizon)[None],
         ]
         return jnp.clip(jnp.concatenate(parts), -OBS_LIMIT, OBS_LIMIT)
 
@@ -267,9 +300,14 @@ class PhalangeTrack(PhalangeEnv):
     def default_ranges(self, kinds=(1.0, 1.0, 1.0)) -> tasks.TrackRanges:
         f = lambda *x: jnp.asarray(x, dtype=jnp.float64)  # noqa: E731
         return tasks.TrackRanges(
-            kind_probs=f(*kinds), amplitude=f(math.radians(15), math.radians(30)),
-            t_start=f(0.3, 1.0), rise=f(0.8, 1.5), dwell=f(0.5, 1.5), fall=f(0.8, 1.5),
-            radius=f(0.006, 0.010), rpm=f(12.0, 20.0),
+            kind_probs=f(*kinds),
+            amplitude=f(math.radians(15), math.radians(30)),
+            t_start=f(0.3, 1.0),
+            rise=f(0.8, 1.5),
+            dwell=f(0.5, 1.5),
+            fall=f(0.8, 1.5),
+            radius=f(0.006, 0.010),
+            rpm=f(12.0, 20.0),
         )
 
     def sample_task(self, key, ranges):
@@ -286,12 +324,23 @@ class PhalangeTrack(PhalangeEnv):
         """The paper's timing (Sec. 4): motion from 10 s, rise 10 s, dwell 20 s, fall
         10 s, amplitude pi/6, 60 s episodes; circumduction one 1 rpm cone of r_c = 10 mm
         in 70 s. (Episodes start settled, so the first 10 s are a plain hold.)"""
-        p = self.params_for(kind, physics, horizon=70.0 if kind == "circumduction" else 60.0,
-                            **overrides)
+        p = self.params_for(
+            kind, physics, horizon=70.0 if kind == "circumduction" else 60.0, **overrides
+        )
         f = lambda *x: jnp.asarray(x, dtype=jnp.float64)  # noqa: E731
-        r = eqx.tree_at(lambda r: (r.amplitude, r.t_start, r.rise, r.dwell, r.fall, r.radius, r.rpm),
-                        p.ranges, (f(math.pi / 6, math.pi / 6), f(10.0, 10.0), f(10.0, 10.0),
-                                   f(20.0, 20.0), f(10.0, 10.0), f(0.01, 0.01), f(1.0, 1.0)))
+        r = eqx.tree_at(
+            lambda r: (r.amplitude, r.t_start, r.rise, r.dwell, r.fall, r.radius, r.rpm),
+            p.ranges,
+            (
+                f(math.pi / 6, math.pi / 6),
+                f(10.0, 10.0),
+                f(10.0, 10.0),
+                f(20.0, 20.0),
+                f(10.0, 10.0),
+                f(0.01, 0.01),
+                f(1.0, 1.0),
+            ),
+        )
         return eqx.tree_at(lambda q: q.ranges, p, r)
 
 
@@ -305,8 +354,9 @@ class PhalangeReach(PhalangeEnv):
 
     def default_ranges(self) -> tasks.ReachRanges:
         f = lambda *x: jnp.asarray(x, dtype=jnp.float64)  # noqa: E731
-        return tasks.ReachRanges(tilt=f(math.radians(5), math.radians(30)),
-                                 azimuth=f(0.0, 2 * math.pi), rise=f(0.5, 0.5))
+        return tasks.ReachRanges(
+            tilt=f(math.radians(5), math.radians(30)), azimuth=f(0.0, 2 * math.pi), rise=f(0.5, 0.5)
+        )
 
     def sample_task(self, key, ranges):
         return tasks.sample_reach(key, ranges)

@@ -70,10 +70,13 @@ class PhalangeGymEnv(gym.Env):
 
     metadata = {"render_modes": ["rgb_array", "human"], "render_fps": 25}
 
-    def __init__(self, task: str = "PhalangeTrack", render_mode: str | None = None, params=None,
-                 **overrides):
+    def __init__(
+        self, task: str = "PhalangeTrack", render_mode: str | None = None, params=None, **overrides
+    ):
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
-            raise ValueError(f"render_mode: expected one of {self.metadata['render_modes']}, got {render_mode!r}")
+            raise ValueError(
+                f"render_mode: expected one of {self.metadata['render_modes']}, got {render_mode!r}"
+            )
         self.env, self.params = _make(task, params, overrides)
         self.observation_space, self.action_space = _spaces(self.env)
         self.render_mode = render_mode
@@ -81,8 +84,9 @@ class PhalangeGymEnv(gym.Env):
         self._reset = _compiled("reset", self.env.reset, (key, self.params), self.env)
         state = jax.eval_shape(self.env.reset, key, self.params)[1]
         action = jax.ShapeDtypeStruct(self.action_space.shape, jnp.float64)
-        self._step = _compiled("step", self.env.step_env, (key, state, action, self.params),
-                               self.env)
+        self._step = _compiled(
+            "step", self.env.step_env, (key, state, action, self.params), self.env
+        )
         self._key = None
         self.state = None
         self._renderer = None
@@ -98,7 +102,9 @@ class PhalangeGymEnv(gym.Env):
             raise RuntimeError("step() before reset()")
         a = _checked(action, self.action_space.shape)
         self._key, k = jax.random.split(self._key)
-        obs, self.state, reward, term, trunc, info = self._step(k, self.state, jnp.asarray(a), self.params)
+        obs, self.state, reward, term, trunc, info = self._step(
+            k, self.state, jnp.asarray(a), self.params
+        )
         info = {
             "tip_error_mm": float(info["tip_error_mm"]),
             "effort": float(info["effort"]),
@@ -111,7 +117,9 @@ class PhalangeGymEnv(gym.Env):
 
     def render(self):
         if self.render_mode is None:
-            gym.logger.warn("render() without a render_mode; pass render_mode='rgb_array' to make()")
+            gym.logger.warn(
+                "render() without a render_mode; pass render_mode='rgb_array' to make()"
+            )
             return None
         if self.state is None:
             raise RuntimeError("render() before reset()")
@@ -150,12 +158,16 @@ class PhalangeVectorEnv(VectorEnv):
         key = jax.random.PRNGKey(0)
         keys = jax.random.split(key, self.num_envs)
         reset = jax.vmap(self.env.reset, (0, None))
-        self._reset = _compiled("vector_reset", reset, (keys, self.params), self.env,
-                                self.num_envs)
+        self._reset = _compiled("vector_reset", reset, (keys, self.params), self.env, self.num_envs)
         state = jax.eval_shape(reset, keys, self.params)[1]
         actions = jax.ShapeDtypeStruct(self.action_space.shape, jnp.float64)
-        self._step = _compiled("vector_step", self._step_split,
-                               (key, state, actions, self.params), self.env, self.num_envs)
+        self._step = _compiled(
+            "vector_step",
+            self._step_split,
+            (key, state, actions, self.params),
+            self.env,
+            self.num_envs,
+        )
         self._key = None
         self.state = None
 
@@ -176,13 +188,17 @@ class PhalangeVectorEnv(VectorEnv):
             raise RuntimeError("step() before reset()")
         a = _checked(actions, self.action_space.shape)
         self._key, (obs, self.state, reward, term, trunc, info) = self._step(
-            self._key, self.state, jnp.asarray(a), self.params)
+            self._key, self.state, jnp.asarray(a), self.params
+        )
         term, trunc = np.array(term), np.array(trunc)
         done = term | trunc
         every = np.ones(self.num_envs, bool)
         infos = {
-            "tip_error_mm": np.array(info["tip_error_mm"]), "_tip_error_mm": every,
-            "termination_reason": np.array(info["termination_reason"]), "_termination_reason": every,
-            "final_obs": np.array(info["final_observation"]), "_final_obs": done,
+            "tip_error_mm": np.array(info["tip_error_mm"]),
+            "_tip_error_mm": every,
+            "termination_reason": np.array(info["termination_reason"]),
+            "_termination_reason": every,
+            "final_obs": np.array(info["final_observation"]),
+            "_final_obs": done,
         }
         return np.array(obs), np.array(reward), term, trunc, infos

@@ -1,6 +1,7 @@
 """Pictures of an env state: phalange, tendons (shaded by force) and the desired tip.
 
-Two orthographic views of {0}: the side (seen along Z0) and the front (seen along X0). Drawn with matplotlib on an Agg canvas for "rgb_array"; "human" shows the same
+Two orthographic views of {0}: the side (seen along Z0) and the front (seen along X0),
+drawn with matplotlib on an Agg canvas for "rgb_array"; "human" shows the same
 figure in a pyplot window.
 """
 
@@ -38,7 +39,9 @@ class Renderer:
         length = float(ph.phalange.length)
         want = np.asarray(tasks.desired(state.task, state.t, ph.phalange.length)[0])
         ts = np.linspace(0.0, float(params.horizon), 120)
-        path = np.stack([np.asarray(tasks.desired(state.task, t, ph.phalange.length)[0]) for t in ts])
+        path = np.stack(
+            [np.asarray(tasks.desired(state.task, t, ph.phalange.length)[0]) for t in ts]
+        )
         if self._fig is None:
             self._fig = self._figure()
         fig = self._fig
@@ -47,13 +50,30 @@ class Renderer:
         for i, (title, axis, label) in enumerate(views):
             ax = fig.add_subplot(1, 2, i + 1)
             mm = 1e3
-            ax.plot(path[:, axis] * mm, path[:, 1] * mm, color="0.75", lw=1, ls="--", label="desired path")
+            ax.plot(
+                path[:, axis] * mm,
+                path[:, 1] * mm,
+                color="0.75",
+                lw=1,
+                ls="--",
+                label="desired path",
+            )
             for k in range(len(force)):
                 shade = min(max(force[k], 0.0), 1.0)
-                ax.plot([org[k, axis] * mm, ins[k, axis] * mm], [org[k, 1] * mm, ins[k, 1] * mm],
-                        color=(0.9 * shade + 0.1, 0.2, 0.8 * (1 - shade)), lw=1.5)
-            ax.plot([base[axis] * mm, tip[axis] * mm], [base[1] * mm, tip[1] * mm],
-                    color="0.2", lw=8, solid_capstyle="round", label="phalange")
+                ax.plot(
+                    [org[k, axis] * mm, ins[k, axis] * mm],
+                    [org[k, 1] * mm, ins[k, 1] * mm],
+                    color=(0.9 * shade + 0.1, 0.2, 0.8 * (1 - shade)),
+                    lw=1.5,
+                )
+            ax.plot(
+                [base[axis] * mm, tip[axis] * mm],
+                [base[1] * mm, tip[1] * mm],
+                color="0.2",
+                lw=8,
+                solid_capstyle="round",
+                label="phalange",
+            )
             ax.plot(org[:, axis] * mm, org[:, 1] * mm, "s", color="0.4", ms=4)
             ax.plot(want[axis] * mm, want[1] * mm, "*", color="C1", ms=12, label="target")
             lim = 1.1 * length * mm

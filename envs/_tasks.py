@@ -34,7 +34,7 @@ class Task(eqx.Module):
     """One episode's desired motion (SI units); fields unused by `kind` are ignored."""
 
     kind: Int[Array, ""]  # FLEXION | ADDUCTION | CIRCUMDUCTION | REACH
-    direction: Float[Array, "3"]  # horizontal unit vector the tip tilts toward
+    direction: Float[Array, 3]  # horizontal unit vector the tip tilts toward
     amplitude: Float[Array, ""]  # tilt from upright [rad]
     t_start: Float[Array, ""]  # [s]
     rise: Float[Array, ""]  # [s]
@@ -45,8 +45,9 @@ class Task(eqx.Module):
 
 
 def _path(task: Task, kind: str) -> Path:
-    return Path(kind, task.amplitude, task.t_start, task.rise, task.dwell, task.fall,
-                task.radius, task.rpm)
+    return Path(
+        kind, task.amplitude, task.t_start, task.rise, task.dwell, task.fall, task.radius, task.rpm
+    )
 
 
 def _tilt(angle, rate, direction, length):
@@ -71,14 +72,20 @@ def plan(task: Task, t, length, projected: bool = False):
     the rest-to-rest move to its target). With `projected=False` the circumduction
     circle is the paper's (what the PD CNS drives its virtual tip along)."""
     angle, rate = desired_angle(t, _path(task, "flexion"))
-    reach_angle, reach_rate = desired_angle(t, eqx.tree_at(
-        lambda p: p.dwell, _path(task, "flexion"), jnp.inf))
+    reach_angle, reach_rate = desired_angle(
+        t, eqx.tree_at(lambda p: p.dwell, _path(task, "flexion"), jnp.inf)
+    )
     rr = _tilt(angle, rate, task.direction, length)
     reach = _tilt(reach_angle, reach_rate, task.direction, length)
     circle = _circle(task, t, length, projected)
     return jax.tree_util.tree_map(
-        lambda a, b, c: jnp.where(task.kind == CIRCUMDUCTION, b,
-                                  jnp.where(task.kind == REACH, c, a)), rr, circle, reach)
+        lambda a, b, c: jnp.where(
+            task.kind == CIRCUMDUCTION, b, jnp.where(task.kind == REACH, c, a)
+        ),
+        rr,
+        circle,
+        reach,
+    )
 
 
 def desired(task: Task, t, length):
@@ -93,22 +100,22 @@ def desired(task: Task, t, length):
 class TrackRanges(eqx.Module):
     """Per-episode randomisation of `PhalangeTrack` (uniform in [lo, hi]; SI units)."""
 
-    kind_probs: Float[Array, "3"]  # P(flexion), P(adduction), P(circumduction)
-    amplitude: Float[Array, "2"]  # [rad]
-    t_start: Float[Array, "2"]  # [s]
-    rise: Float[Array, "2"]  # [s]
-    dwell: Float[Array, "2"]  # [s]
-    fall: Float[Array, "2"]  # [s]
-    radius: Float[Array, "2"]  # [m]
-    rpm: Float[Array, "2"]  # [rev/min]
+    kind_probs: Float[Array, 3]  # P(flexion), P(adduction), P(circumduction)
+    amplitude: Float[Array, 2]  # [rad]
+    t_start: Float[Array, 2]  # [s]
+    rise: Float[Array, 2]  # [s]
+    dwell: Float[Array, 2]  # [s]
+    fall: Float[Array, 2]  # [s]
+    radius: Float[Array, 2]  # [m]
+    rpm: Float[Array, 2]  # [rev/min]
 
 
 class ReachRanges(eqx.Module):
     """Per-episode randomisation of `PhalangeReach` targets (uniform; SI units)."""
 
-    tilt: Float[Array, "2"]  # polar angle of the target from upright [rad]
-    azimuth: Float[Array, "2"]  # [rad] about Y0, 0 = toward +X0
-    rise: Float[Array, "2"]  # duration of the PD CNS's planned move [s]
+    tilt: Float[Array, 2]  # polar angle of the target from upright [rad]
+    azimuth: Float[Array, 2]  # [rad] about Y0, 0 = toward +X0
+    rise: Float[Array, 2]  # duration of the PD CNS's planned move [s]
 
 
 def _uniform(key, r):
@@ -119,9 +126,17 @@ def sample_track(key, r: TrackRanges) -> Task:
     k = jax.random.split(key, 8)
     kind = jax.random.choice(k[0], 3, p=r.kind_probs / jnp.sum(r.kind_probs))
     direction = jnp.where(kind == ADDUCTION, jnp.array(_ADDUCTION_DIR), jnp.array(_FLEXION_DIR))
-    return Task(kind, direction, _uniform(k[1], r.amplitude), _uniform(k[2], r.t_start),
-                _uniform(k[3], r.rise), _uniform(k[4], r.dwell), _uniform(k[5], r.fall),
-                _uniform(k[6], r.radius), _uniform(k[7], r.rpm))
+    return Task(
+        kind,
+        direction,
+        _uniform(k[1], r.amplitude),
+        _uniform(k[2], r.t_start),
+        _uniform(k[3], r.rise),
+        _uniform(k[4], r.dwell),
+        _uniform(k[5], r.fall),
+        _uniform(k[6], r.radius),
+        _uniform(k[7], r.rpm),
+    )
 
 
 def sample_reach(key, r: ReachRanges) -> Task:
@@ -129,5 +144,14 @@ def sample_reach(key, r: ReachRanges) -> Task:
     psi = _uniform(k[1], r.azimuth)
     direction = jnp.stack([jnp.cos(psi), 0.0 * psi, jnp.sin(psi)])
     zero = jnp.zeros(())
-    return Task(jnp.asarray(REACH), direction, _uniform(k[0], r.tilt), zero,
-                _uniform(k[2], r.rise), zero, jnp.ones(()), jnp.ones(()) * 0.01, jnp.ones(()))
+    return Task(
+        jnp.asarray(REACH),
+        direction,
+        _uniform(k[0], r.tilt),
+        zero,
+        _uniform(k[2], r.rise),
+        zero,
+        jnp.ones(()),
+        jnp.ones(()) * 0.01,
+        jnp.ones(()),
+    )

@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import gymnasium as gym
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 from jaxphal.bench import best_of
@@ -19,8 +18,11 @@ from jaxphal.bench import best_of
 from . import IDS
 from ._env import PhalangeTrack
 
-TARGETS = {"gymnasium, 1 env": 200.0, "gymnasium vector, 64 envs": 5_000.0,
-           "JAX-native, 256 envs in lax.scan": 10_000.0}
+TARGETS = {
+    "gymnasium, 1 env": 200.0,
+    "gymnasium vector, 64 envs": 5_000.0,
+    "JAX-native, 256 envs in lax.scan": 10_000.0,
+}
 
 
 def bench_env(args) -> dict:
@@ -68,7 +70,8 @@ def bench_env(args) -> dict:
             ka, ks = jax.random.split(k)
             a = jax.random.uniform(ka, (n_envs, 4), minval=0.05, maxval=0.15)
             obs, s, r, te, tr, _ = jax.vmap(fenv.step, (0, 0, 0, None))(
-                jax.random.split(ks, n_envs), s, a, params)
+                jax.random.split(ks, n_envs), s, a, params
+            )
             return s, r
 
         return jax.lax.scan(body, state, jax.random.split(key, n3))[1]
@@ -76,17 +79,23 @@ def bench_env(args) -> dict:
     key = jax.random.PRNGKey(0)
     jax.block_until_ready(run(key))
     rows["JAX-native, 256 envs in lax.scan"] = {
-        "steps": n_envs * n3, "seconds": best_of(lambda: jax.block_until_ready(run(key)), repeats)}
+        "steps": n_envs * n3,
+        "seconds": best_of(lambda: jax.block_until_ready(run(key)), repeats),
+    }
 
-    print(f"\n== env: PhalangeTrack, random activations in [0.05, 0.15], dt = "
-          f"{float(params.dt) * 1e3:g} ms, best of {repeats}")
+    print(
+        f"\n== env: PhalangeTrack, random activations in [0.05, 0.15], dt = "
+        f"{float(params.dt) * 1e3:g} ms, best of {repeats}"
+    )
     print(f"{'':34s} {'env steps':>10s} {'seconds':>9s} {'env-steps/s':>12s} {'target':>9s}")
     for label, r in rows.items():
         r["steps_per_s"] = r["steps"] / r["seconds"]
         r["target"] = TARGETS[label]
         ok = "ok" if r["steps_per_s"] >= r["target"] else "BELOW"
-        print(f"{label:34s} {r['steps']:10d} {r['seconds']:9.3f} {r['steps_per_s']:12.0f} "
-              f"{r['target']:9.0f} {ok}")
+        print(
+            f"{label:34s} {r['steps']:10d} {r['seconds']:9.3f} {r['steps_per_s']:12.0f} "
+            f"{r['target']:9.0f} {ok}"
+        )
     return rows
 
 

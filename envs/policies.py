@@ -42,6 +42,7 @@ def zero() -> Policy:
 
 def random_uniform() -> Policy:
     """a ~ U[0, 1]^4, a fresh draw every control interval."""
+
     def act(key, ps, obs, s, params):
         return jax.random.uniform(key, (4,), dtype=jnp.float64), ps
 
@@ -50,6 +51,7 @@ def random_uniform() -> Policy:
 
 def pretension() -> Policy:
     """Hold every MTU at the pre-tension F_PT (the start equilibrium)."""
+
     def act(key, ps, obs, s, params):
         return jnp.full(4, params.physics.controller.pretension / params.f_max), ps
 
@@ -111,20 +113,29 @@ def rollout(env, policy: Policy, params, key, num_envs: int, num_steps: int | No
             a, ps = policy.act(ka, ps, obs, s, params)
             obs2, s2, r, te, tr, info = env.step_env(ks, s, a, params)
             live = ~done
-            out = dict(reward=jnp.where(live, r, 0.0), live=live, terminated=te & live,
-                       reason=jnp.where(live, info["termination_reason"], 0),
-                       err=jnp.where(live & ~te, info["tip_error_mm"], 0.0),
-                       tip=phys.readout(s2.plant, params.physics).tip,
-                       desired=tasks.desired(s2.task, s2.t, params.physics.phalange.length)[0])
+            out = dict(
+                reward=jnp.where(live, r, 0.0),
+                live=live,
+                terminated=te & live,
+                reason=jnp.where(live, info["termination_reason"], 0),
+                err=jnp.where(live & ~te, info["tip_error_mm"], 0.0),
+                tip=phys.readout(s2.plant, params.physics).tip,
+                desired=tasks.desired(s2.task, s2.t, params.physics.phalange.length)[0],
+            )
             return (obs2, s2, ps, done | te | tr), out
 
-        _, out = jax.lax.scan(body, (obs, s, ps, jnp.zeros((), bool)), jax.random.split(k_run, num_steps))
+        _, out = jax.lax.scan(
+            body, (obs, s, ps, jnp.zeros((), bool)), jax.random.split(k_run, num_steps)
+        )
         n_ok = jnp.sum(out["live"] & ~out["terminated"])
         return dict(
-            **{"return": jnp.sum(out["reward"])}, length=jnp.sum(out["live"]),
-            terminated=jnp.any(out["terminated"]), reason=jnp.max(out["reason"]),
+            **{"return": jnp.sum(out["reward"])},
+            length=jnp.sum(out["live"]),
+            terminated=jnp.any(out["terminated"]),
+            reason=jnp.max(out["reason"]),
             mean_tip_error_mm=jnp.sum(out["err"]) / jnp.maximum(n_ok, 1),
-            tip=out["tip"], desired=out["desired"],
+            tip=out["tip"],
+            desired=out["desired"],
         )
 
     res = jax.jit(jax.vmap(one))(keys)

@@ -19,28 +19,81 @@ jax.config.update("jax_enable_x64", True)
 
 # Public name -> the module that defines it.
 _EXPORTS = {
-    "ConfigError": "_config", "case_names": "_config", "case_path": "_config",
-    "dumps": "_config", "from_dict": "_config", "get_param": "_config",
-    "load_config": "_config", "set_param": "_config", "to_dict": "_config",
-    "MTU": "_params", "Config": "_params", "Controller": "_params", "Drive": "_params",
-    "Joint": "_params", "Options": "_params", "Params": "_params", "Path": "_params",
+    "ConfigError": "_config",
+    "case_names": "_config",
+    "case_path": "_config",
+    "dumps": "_config",
+    "from_dict": "_config",
+    "get_param": "_config",
+    "load_config": "_config",
+    "set_param": "_config",
+    "to_dict": "_config",
+    "MTU": "_params",
+    "Config": "_params",
+    "Controller": "_params",
+    "Drive": "_params",
+    "Joint": "_params",
+    "Options": "_params",
+    "Params": "_params",
+    "Path": "_params",
     "Phalange": "_params",
-    "RESULTS": "_solve", "Energy": "_solve", "SimulationError": "_solve", "Stats": "_solve",
-    "Trajectory": "_solve", "simulate": "_solve", "solve": "_solve",
+    "RESULTS": "_solve",
+    "Energy": "_solve",
+    "SimulationError": "_solve",
+    "Stats": "_solve",
+    "Trajectory": "_solve",
+    "simulate": "_solve",
+    "solve": "_solve",
     "rollout": "_grad",
-    "SweepResult": "_sweep", "sweep": "_sweep",
-    "desired_angle": "_paths", "desired_tip": "_paths",
+    "SweepResult": "_sweep",
+    "sweep": "_sweep",
+    "desired_angle": "_paths",
+    "desired_tip": "_paths",
 }
 _SUBMODULES = ("plant", "files", "cache", "bench", "envs", "train")
-__all__ = ["Config", "ConfigError", "Controller", "Drive", "Energy", "Joint", "MTU",
-    "Options", "Params", "Path", "Phalange", "RESULTS", "SimulationError", "Stats",
-    "SweepResult", "Trajectory", "case_names", "case_path", "desired_angle", "desired_tip",
-    "dumps", "from_dict", "get_param", "load_config", "rollout", "set_param", "simulate",
-    "solve", "sweep", "to_dict"]
+__all__ = [
+    "Config",
+    "ConfigError",
+    "Controller",
+    "Drive",
+    "Energy",
+    "Joint",
+    "MTU",
+    "Options",
+    "Params",
+    "Path",
+    "Phalange",
+    "RESULTS",
+    "SimulationError",
+    "Stats",
+    "SweepResult",
+    "Trajectory",
+    "case_names",
+    "case_path",
+    "desired_angle",
+    "desired_tip",
+    "dumps",
+    "from_dict",
+    "get_param",
+    "load_config",
+    "rollout",
+    "set_param",
+    "simulate",
+    "solve",
+    "sweep",
+    "to_dict",
+]
 
 if TYPE_CHECKING:
     from ._config import (
-        ConfigError, case_names, case_path, dumps, from_dict, get_param, load_config, set_param,
+        ConfigError,
+        case_names,
+        case_path,
+        dumps,
+        from_dict,
+        get_param,
+        load_config,
+        set_param,
         to_dict,
     )
     from ._grad import rollout
@@ -74,9 +127,13 @@ def _register_gym_ids() -> None:
 
     for env_id, task in GYM_IDS.items():
         if env_id not in registry:
-            register(id=env_id, entry_point="jaxphal.envs._gym:PhalangeGymEnv",
-                     vector_entry_point="jaxphal.envs._gym:PhalangeVectorEnv",
-                     kwargs={"task": task}, disable_env_checker=False)
+            register(
+                id=env_id,
+                entry_point="jaxphal.envs._gym:PhalangeGymEnv",
+                vector_entry_point="jaxphal.envs._gym:PhalangeVectorEnv",
+                kwargs={"task": task},
+                disable_env_checker=False,
+            )
 
 
 _register_gym_ids()

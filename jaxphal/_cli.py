@@ -33,11 +33,17 @@ class CLIError(Exception):
 
 
 def _add_config_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("config", metavar="CASE",
-                   help="a shipped case (`jaxphal cases`, e.g. flexion) or a TOML config file")
     p.add_argument(
-        "--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
-        help="override one config value (TOML syntax: 2e4, [1, 2, 3], \"kvaerno4\"); repeatable",
+        "config",
+        metavar="CASE",
+        help="a shipped case (`jaxphal cases`, e.g. flexion) or a TOML config file",
+    )
+    p.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="SECTION.KEY=VALUE",
+        help='override one config value (TOML syntax: 2e4, [1, 2, 3], "kvaerno4"); repeatable',
     )
 
 
@@ -53,8 +59,9 @@ def use_cpu_devices(n: int | None) -> None:
 
     requested = n is not None
     if not requested:
-        if "JAX_NUM_CPU_DEVICES" in os.environ or \
-                "host_platform_device_count" in os.environ.get("XLA_FLAGS", ""):
+        if "JAX_NUM_CPU_DEVICES" in os.environ or "host_platform_device_count" in os.environ.get(
+            "XLA_FLAGS", ""
+        ):
             return
         n = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
     if n < 1:
@@ -63,8 +70,10 @@ def use_cpu_devices(n: int | None) -> None:
         jax.config.update("jax_num_cpu_devices", n)
     except RuntimeError:  # JAX ran before the command, e.g. `main` called from Python
         if requested and len(jax.devices("cpu")) != n:
-            raise CLIError(f"--cpu-devices: JAX's CPU backend has already started with "
-                           f"{len(jax.devices('cpu'))} device(s)") from None
+            raise CLIError(
+                f"--cpu-devices: JAX's CPU backend has already started with "
+                f"{len(jax.devices('cpu'))} device(s)"
+            ) from None
 
 
 def trajectory_table(traj) -> tuple[list[str], list]:
@@ -117,7 +126,9 @@ def summary(traj, config, timings: dict) -> dict:
     from ._solve import resolved, status
     from .files import versions
 
-    values = cache.compiled("summary", jax.jit(_summary_values), (traj,), static=config.options)(traj)
+    values = cache.compiled("summary", jax.jit(_summary_values), (traj,), static=config.options)(
+        traj
+    )
     values = {k: np.asarray(v).tolist() for k, v in values.items()}
     out = {
         "case": config.params.path.kind,
@@ -135,8 +146,20 @@ def summary(traj, config, timings: dict) -> dict:
         "timings": timings,
         "versions": versions(),
     }
-    order = ["case", "status", "tracking_rms_mm", "tracking_max_mm", "tip_rms_mm", "tip_max_mm",
-             "f_se_peak_n", "f_se_min_n", "f_cf_peak_n", "f_cf_min_n", "slack_mtus", "effort_n2"]
+    order = [
+        "case",
+        "status",
+        "tracking_rms_mm",
+        "tracking_max_mm",
+        "tip_rms_mm",
+        "tip_max_mm",
+        "f_se_peak_n",
+        "f_se_min_n",
+        "f_cf_peak_n",
+        "f_cf_min_n",
+        "slack_mtus",
+        "effort_n2",
+    ]
     return {k: out[k] for k in order + [k for k in out if k not in order]}
 
 
@@ -170,8 +193,11 @@ def cmd_simulate(args) -> int:
     out = Path(args.out) if args.out else Path("out") / Path(args.config).stem
     exe = compiled_solve(config, timings)
     if timings["source"] == "compiled":
-        _say(args, f"compiled the solve in {timings['trace'] + timings['compile']:.1f} s "
-             "(cached for the next run with these options)")
+        _say(
+            args,
+            f"compiled the solve in {timings['trace'] + timings['compile']:.1f} s "
+            "(cached for the next run with these options)",
+        )
     t0 = time.perf_counter()
     traj = jax.block_until_ready(exe(config.params))
     timings["solve"] = time.perf_counter() - t0
@@ -217,11 +243,23 @@ def cmd_grad(args) -> int:
     value, grads, mode, _ = value_and_grad(config, _wrt(args.wrt), objective, args.mode)
     seconds = time.perf_counter() - t0
     grad = {k: np.asarray(v).tolist() for k, v in grads.items()}
-    if not (np.isfinite(float(value)) and all(np.isfinite(np.asarray(v)).all() for v in grads.values())):
-        raise CLIError("non-finite loss or gradient (the solve failed at these parameters)",
-                       EXIT_FAILED)
-    print(json.dumps({"loss": float(value), "grad": grad, "mode": mode, "seconds": seconds,
-                      "objective": objective.label}))
+    if not (
+        np.isfinite(float(value)) and all(np.isfinite(np.asarray(v)).all() for v in grads.values())
+    ):
+        raise CLIError(
+            "non-finite loss or gradient (the solve failed at these parameters)", EXIT_FAILED
+        )
+    print(
+        json.dumps(
+            {
+                "loss": float(value),
+                "grad": grad,
+                "mode": mode,
+                "seconds": seconds,
+                "objective": objective.label,
+            }
+        )
+    )
     return 0
 
 
@@ -241,21 +279,31 @@ def cmd_tune(args) -> int:
         raise CLIError("command.offsets: the config has no knots; add --knots K (e.g. 8)")
     out = Path(args.out)
     try:
-        info = tune(config, wrt, Objective.parse(args.loss), args.steps, out, lr=args.lr,
-                    mode=args.mode, progress=not args.quiet, source=args.config)
+        info = tune(
+            config,
+            wrt,
+            Objective.parse(args.loss),
+            args.steps,
+            out,
+            lr=args.lr,
+            mode=args.mode,
+            progress=not args.quiet,
+            source=args.config,
+        )
     except TuningStopped as e:
         raise CLIError(str(e), EXIT_FAILED) from None
     if "best_config" in info:
         _tip_comparison(config, info["best_config"], out / "tip_paths.png")
     if not args.quiet:
-        print(f"objective {info['initial_loss']:.6g} -> {info['best_loss']:.6g} "
-              f"({100 * info['improvement']:.1f}% lower) in {info['steps_run']} steps -> {out}/")
+        print(
+            f"objective {info['initial_loss']:.6g} -> {info['best_loss']:.6g} "
+            f"({100 * info['improvement']:.1f}% lower) in {info['steps_run']} steps -> {out}/"
+        )
     return 0
 
 
 def _tip_comparison(before, after, path) -> None:
     import jax
-
     import numpy as np
 
     from ._figures import tip_paths
@@ -276,13 +324,17 @@ def cmd_sensitivity(args) -> int:
     out = Path(args.out) if args.out else Path("out") / f"{Path(args.config).stem}_sensitivity"
     names = list(rows[0])
     with staged_dir(out, owned=("sensitivity.csv", "sensitivity.png")) as tmp:
-        write_atomic(tmp / "sensitivity.csv", csv_text(names, [[r[n] for n in names] for r in rows]))
+        write_atomic(
+            tmp / "sensitivity.csv", csv_text(names, [[r[n] for n in names] for r in rows])
+        )
         sensitivity_bars(rows, SENSITIVITY_METRICS, tmp / "sensitivity.png", values)
     if not args.quiet:
         for m in SENSITIVITY_METRICS:
             top = sorted(rows, key=lambda r: -abs(r[f"elasticity_{m}"]))[:3]
-            print(f"{m} = {values[m]:.4g}: most sensitive to " + ", ".join(
-                f"{r['parameter']} ({r[f'elasticity_{m}']:+.3g})" for r in top))
+            print(
+                f"{m} = {values[m]:.4g}: most sensitive to "
+                + ", ".join(f"{r['parameter']} ({r[f'elasticity_{m}']:+.3g})" for r in top)
+            )
         print(f"-> {out}/")
     return 0
 
@@ -302,19 +354,34 @@ def cmd_sweep(args) -> int:
     if len(grid) != len(args.grid):
         raise CLIError("--grid: a parameter is given twice")
     out = Path(args.out)
-    result = sweep(config, grid, zipped=args.zip, chunk=args.chunk, out=out,
-                   resume=args.resume, progress=not args.quiet)
-    info = dict(result.summary, config=args.config, grid={k: v.tolist() for k, v in grid.items()},
-                zip=args.zip, versions=versions())
+    result = sweep(
+        config,
+        grid,
+        zipped=args.zip,
+        chunk=args.chunk,
+        out=out,
+        resume=args.resume,
+        progress=not args.quiet,
+    )
+    info = dict(
+        result.summary,
+        config=args.config,
+        grid={k: v.tolist() for k, v in grid.items()},
+        zip=args.zip,
+        versions=versions(),
+    )
     if jax.process_index() == 0:
         if not args.no_figures:
             info["figures"] = sweep_figures(result.table, list(grid), out, factorial=not args.zip)
         write_json(out / "summary.json", info)
     if not args.quiet:
         rate = info["sims_per_s"]
-        print(f"{info['members']} members, {info['failures']} failed, "
-              f"{info['wall_s']:.1f} s" + (f" ({rate:.1f} sims/s)" if rate else "")
-              + f" on {len(info['devices'])} device(s) -> {out}/")
+        print(
+            f"{info['members']} members, {info['failures']} failed, "
+            f"{info['wall_s']:.1f} s"
+            + (f" ({rate:.1f} sims/s)" if rate else "")
+            + f" on {len(info['devices'])} device(s) -> {out}/"
+        )
     return 0
 
 
@@ -336,23 +403,45 @@ def cmd_train(args) -> int:
 
     if args.env not in ENVS:
         raise CLIError(f"--env: expected one of {', '.join(sorted(ENVS))}, got {args.env!r}")
-    cfg = ppo.PPOConfig(env=args.env, total_steps=args.steps, num_envs=args.num_envs,
-                        rollout=args.rollout, lr=args.lr, hidden=args.hidden, seed=args.seed)
+    cfg = ppo.PPOConfig(
+        env=args.env,
+        total_steps=args.steps,
+        num_envs=args.num_envs,
+        rollout=args.rollout,
+        lr=args.lr,
+        hidden=args.hidden,
+        seed=args.seed,
+    )
     if cfg.num_envs * cfg.rollout % cfg.minibatches:
-        raise CLIError(f"--num-envs x --rollout: must be divisible by {cfg.minibatches}, "
-                       f"got {cfg.num_envs} x {cfg.rollout}")
+        raise CLIError(
+            f"--num-envs x --rollout: must be divisible by {cfg.minibatches}, "
+            f"got {cfg.num_envs} x {cfg.rollout}"
+        )
     if args.eval_episodes < 0:
         raise CLIError(f"--eval-episodes: must be >= 0, got {args.eval_episodes}")
     out = Path(args.out)
     if out.exists() and not out.is_dir():
         raise CLIError(f"--out: {out} exists and is not a directory")
     try:
-        ppo.train(cfg, out, resume=args.resume, checkpoint_every=args.checkpoint_every,
-                  progress=not args.quiet, eval_episodes=args.eval_episodes)
+        ppo.train(
+            cfg,
+            out,
+            resume=args.resume,
+            checkpoint_every=args.checkpoint_every,
+            progress=not args.quiet,
+            eval_episodes=args.eval_episodes,
+        )
     except (FileNotFoundError, ValueError) as e:
         raise CLIError(str(e)) from None
-    print(json.dumps({"out": str(out), "checkpoint": str(out / "checkpoint.eqx"),
-                      "best": str(out / "best.eqx")}))
+    print(
+        json.dumps(
+            {
+                "out": str(out),
+                "checkpoint": str(out / "checkpoint.eqx"),
+                "best": str(out / "best.eqx"),
+            }
+        )
+    )
     return 0
 
 
@@ -387,8 +476,12 @@ def cmd_evaluate(args) -> int:
     if args.json:
         write_json(args.json, rows)
     if args.curve:
-        learning_curve(meta["history"], args.curve, title=f"PPO on {name}",
-                       baselines={k: v["return_mean"] for k, v in rows.items() if k != "ppo"})
+        learning_curve(
+            meta["history"],
+            args.curve,
+            title=f"PPO on {name}",
+            baselines={k: v["return_mean"] for k, v in rows.items() if k != "ppo"},
+        )
     return 0
 
 
@@ -410,6 +503,7 @@ def cmd_cache(args) -> int:
 
 def _positive(kind):
     """argparse type: a number of `kind` that is > 0 (one-line error otherwise)."""
+
     def parse(text):
         try:
             value = kind(text)
@@ -434,12 +528,16 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--version", action="version", version=f"jaxphal {__version__}")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
-    p = sub.add_parser("cases", help="list the shipped cases (usable by name as CASE)",
-                       description="List the shipped cases with their one-line descriptions.")
+    p = sub.add_parser(
+        "cases",
+        help="list the shipped cases (usable by name as CASE)",
+        description="List the shipped cases with their one-line descriptions.",
+    )
     p.set_defaults(func=cmd_cases)
 
     p = sub.add_parser(
-        "simulate", help="simulate one config; write trajectory.csv, summary.json, figures/",
+        "simulate",
+        help="simulate one config; write trajectory.csv, summary.json, figures/",
         description="Simulate a config and write DIR/trajectory.csv (SI units), "
         "DIR/summary.json (tracking errors, forces, solver steps, timings) and "
         "DIR/figures/*.png + animation.gif (the paper's Figs. 6-21 for the case).",
@@ -451,24 +549,36 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bars or summary line")
     p.set_defaults(func=cmd_simulate)
 
-    objective_help = ("objective: default (tracking_mse_mm2 + active_effort, each normalised "
-                      "at the start) or NAME[=WEIGHT],... from tracking_mse_mm2, tip_mse_mm2, "
-                      "effort, active_effort, peak_force, slack_penalty")
+    objective_help = (
+        "objective: default (tracking_mse_mm2 + active_effort, each normalised "
+        "at the start) or NAME[=WEIGHT],... from tracking_mse_mm2, tip_mse_mm2, "
+        "effort, active_effort, peak_force, slack_penalty"
+    )
     p = sub.add_parser(
-        "grad", help="objective and its gradient w.r.t. parameters, as JSON",
+        "grad",
+        help="objective and its gradient w.r.t. parameters, as JSON",
         description="Print {loss, grad: {path: value}, mode, seconds} as one JSON object. "
         "Gradients go through the adaptive implicit solve (forward or reverse mode).",
     )
     _add_config_args(p)
-    p.add_argument("--wrt", required=True, metavar="PATHS",
-                   help="comma-separated traced parameters, e.g. controller.kp,controller.rd")
+    p.add_argument(
+        "--wrt",
+        required=True,
+        metavar="PATHS",
+        help="comma-separated traced parameters, e.g. controller.kp,controller.rd",
+    )
     p.add_argument("--loss", default="tracking_mse_mm2", help=objective_help)
-    p.add_argument("--mode", default="auto", choices=("auto", "forward", "reverse"),
-                   help="AD mode; auto = forward for <= 4 numbers, else reverse")
+    p.add_argument(
+        "--mode",
+        default="auto",
+        choices=("auto", "forward", "reverse"),
+        help="AD mode; auto = forward for <= 4 numbers, else reverse",
+    )
     p.set_defaults(func=cmd_grad)
 
     p = sub.add_parser(
-        "tune", help="gradient-tune parameters (optax Adam); writes history, best.toml, figure",
+        "tune",
+        help="gradient-tune parameters (optax Adam); writes history, best.toml, figure",
         description="Tune parameters with Adam on log-parameters (positive ones) and "
         "gradient clipping. DIR gets history.csv (every step), best.toml (a complete "
         "config), summary.json, loss_curve.png and tip_paths.png. With --wrt "
@@ -478,17 +588,26 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--wrt", required=True, metavar="PATHS", help="comma-separated parameters")
     p.add_argument("--steps", type=int, required=True, help="optimisation steps")
     p.add_argument("--loss", default="default", help=objective_help)
-    p.add_argument("--lr", type=float, default=0.05,
-                   help="Adam learning rate (log-parameters: 0.05 = ~5%% per step)")
-    p.add_argument("--knots", type=int, default=0,
-                   help="start command.offsets at K zero knots (trajectory optimisation)")
+    p.add_argument(
+        "--lr",
+        type=float,
+        default=0.05,
+        help="Adam learning rate (log-parameters: 0.05 = ~5%% per step)",
+    )
+    p.add_argument(
+        "--knots",
+        type=int,
+        default=0,
+        help="start command.offsets at K zero knots (trajectory optimisation)",
+    )
     p.add_argument("--mode", default="auto", choices=("auto", "forward", "reverse"))
     p.add_argument("--out", required=True, metavar="DIR", help="output directory")
     p.add_argument("-q", "--quiet", action="store_true")
     p.set_defaults(func=cmd_tune)
 
     p = sub.add_parser(
-        "sensitivity", help="normalised sensitivities of tracking, peak force and effort",
+        "sensitivity",
+        help="normalised sensitivities of tracking, peak force and effort",
         description="d log(metric) / d log(parameter) of tracking_mse_mm2, peak tendon force "
         "and effort with respect to every physical and controller parameter (reverse mode). "
         "Writes DIR/sensitivity.csv and DIR/sensitivity.png.",
@@ -499,25 +618,39 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_sensitivity)
 
     p = sub.add_parser(
-        "sweep", help="vmapped parameter sweep over all devices; results.csv, figures",
+        "sweep",
+        help="vmapped parameter sweep over all devices; results.csv, figures",
         description="Simulate every member of a parameter grid, vmapped in chunks that are "
         "split over all JAX devices. DIR gets results.csv (swept values, metrics, status "
         "per member; rebuilt as each chunk finishes), chunks/, summary.json and a heat map "
         "(two swept parameters) or line plots (one). Interrupted? Rerun with --resume.",
     )
     _add_config_args(p)
-    p.add_argument("--grid", action="append", required=True, metavar="PATH=SPEC",
-                   help="swept parameter: PATH=start:stop:count (inclusive, even), "
-                   "PATH=start:stop:count:log, or PATH=a,b,c; PATH may index, e.g. "
-                   "joint.kr[0]; repeatable (full factorial unless --zip)")
+    p.add_argument(
+        "--grid",
+        action="append",
+        required=True,
+        metavar="PATH=SPEC",
+        help="swept parameter: PATH=start:stop:count (inclusive, even), "
+        "PATH=start:stop:count:log, or PATH=a,b,c; PATH may index, e.g. "
+        "joint.kr[0]; repeatable (full factorial unless --zip)",
+    )
     p.add_argument("--zip", action="store_true", help="pair the grids element-wise")
-    p.add_argument("--chunk", type=int, metavar="N",
-                   help="members per device per compiled call (default: all at once); "
-                   "bounds memory and sets the resume granularity")
-    p.add_argument("--cpu-devices", type=int, metavar="N",
-                   help="split the CPU into N JAX devices, e.g. one per core (default: "
-                   "1 unless JAX_NUM_CPU_DEVICES or XLA_FLAGS set a count); each device "
-                   "compiles the sweep, in turn")
+    p.add_argument(
+        "--chunk",
+        type=int,
+        metavar="N",
+        help="members per device per compiled call (default: all at once); "
+        "bounds memory and sets the resume granularity",
+    )
+    p.add_argument(
+        "--cpu-devices",
+        type=int,
+        metavar="N",
+        help="split the CPU into N JAX devices, e.g. one per core (default: "
+        "1 unless JAX_NUM_CPU_DEVICES or XLA_FLAGS set a count); each device "
+        "compiles the sweep, in turn",
+    )
     p.add_argument("--resume", action="store_true", help="continue an interrupted sweep in DIR")
     p.add_argument("--out", required=True, metavar="DIR", help="output directory")
     p.add_argument("--no-figures", action="store_true")
@@ -525,7 +658,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_sweep)
 
     p = sub.add_parser(
-        "bench", help="time jaxphal against the SciPy reference, side by side",
+        "bench",
+        help="time jaxphal against the SciPy reference, side by side",
         description="Side by side in one run: start-up of `jaxphal simulate` (first and "
         "repeat run), warm solve and compile of the 60 s flexion case next to the test "
         "suite's NumPy/SciPy reference (source checkouts), gradients, sweeps and env "
@@ -534,18 +668,25 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--config", default="flexion", metavar="CASE", help="case to time")
     p.add_argument("--repeats", type=int, default=5, help="warm runs to take the best of")
     p.add_argument("--skip-reference", action="store_true", help="do not run the SciPy reference")
-    p.add_argument("--only", metavar="SECTIONS",
-                   help="comma-separated sections: startup, simulate, grad, sweep, env "
-                   "(default: all)")
+    p.add_argument(
+        "--only",
+        metavar="SECTIONS",
+        help="comma-separated sections: startup, simulate, grad, sweep, env (default: all)",
+    )
     p.add_argument("--json", metavar="FILE", help="also write the numbers as JSON")
-    p.add_argument("--cpu-devices", type=int, metavar="N",
-                   help="JAX CPU devices (default: one per usable core unless "
-                   "JAX_NUM_CPU_DEVICES or XLA_FLAGS set a count); the sweep section times "
-                   "one device and all of them")
+    p.add_argument(
+        "--cpu-devices",
+        type=int,
+        metavar="N",
+        help="JAX CPU devices (default: one per usable core unless "
+        "JAX_NUM_CPU_DEVICES or XLA_FLAGS set a count); the sweep section times "
+        "one device and all of them",
+    )
     p.set_defaults(func=cmd_bench)
 
     p = sub.add_parser(
-        "train", help="train PPO on a learning environment (checkpoints, metrics, eval)",
+        "train",
+        help="train PPO on a learning environment (checkpoints, metrics, eval)",
         description="PPO (equinox + optax) on a JAX-native env. DIR gets checkpoint.eqx/.json "
         "and optimizer.eqx (every --checkpoint-every iterations, atomically; --resume "
         "continues), best.eqx/.json (the best periodic scoring), metrics.csv, "
@@ -567,13 +708,17 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_train)
 
     p = sub.add_parser(
-        "evaluate", help="score a trained agent next to the baseline policies",
+        "evaluate",
+        help="score a trained agent next to the baseline policies",
         description="Run the agent (mean action), the paper's PD CNS, zero, random and "
         "pre-tension policies on the same fixed episodes of the checkpoint's env; print the "
         "table (return, tip error, fraction terminated).",
     )
-    p.add_argument("--checkpoint", metavar="FILE",
-                   help="checkpoint.eqx or best.eqx from `jaxphal train` (omit: baselines only)")
+    p.add_argument(
+        "--checkpoint",
+        metavar="FILE",
+        help="checkpoint.eqx or best.eqx from `jaxphal train` (omit: baselines only)",
+    )
     p.add_argument("--env", help="env (default: the checkpoint's)")
     p.add_argument("--episodes", type=int, default=16)
     p.add_argument("--seed", type=int, default=0)
@@ -581,9 +726,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--curve", metavar="PNG", help="write the learning curve with the baselines")
     p.set_defaults(func=cmd_evaluate)
 
-    p = sub.add_parser("cache", help="show or clear the cache of compiled solves",
-                       description="The cache directory ($JAXPHAL_CACHE_DIR, default "
-                       "~/.cache/jaxphal; JAXPHAL_CACHE_DIR=off disables it) and its size.")
+    p = sub.add_parser(
+        "cache",
+        help="show or clear the cache of compiled solves",
+        description="The cache directory ($JAXPHAL_CACHE_DIR, default "
+        "~/.cache/jaxphal; JAXPHAL_CACHE_DIR=off disables it) and its size.",
+    )
     p.add_argument("--clear", action="store_true", help="delete every cached program")
     p.set_defaults(func=cmd_cache)
     return parser

@@ -84,31 +84,51 @@ SCHEMA: dict[str, dict[str, Spec]] = {
         "t_end": Spec("float", "s", "simulated time", ">0"),
         "save_dt": Spec("float", "s", "output sampling interval", ">0"),
         "gravity": Spec("vec3", "m/s^2", "gravity vector", default=(0.0, 0.0, 0.0)),
-        "energy": Spec("bool", "", "integrate the energy ledger (work, heat) with the state",
-                       default=True),
+        "energy": Spec(
+            "bool", "", "integrate the energy ledger (work, heat) with the state", default=True
+        ),
     },
     "command": {
-        "offsets": Spec("points", "m", "offsets of the commanded tip path at uniform knots "
-                        "from trajectory.t_start to sim.t_end (trajectory optimisation)",
-                        default=()),
+        "offsets": Spec(
+            "points",
+            "m",
+            "offsets of the commanded tip path at uniform knots "
+            "from trajectory.t_start to sim.t_end (trajectory optimisation)",
+            default=(),
+        ),
     },
     "solver": {
-        "name": Spec("choice", "", "solver: auto (rodas4 for forward solves and sweeps, "
-                     "kvaerno5 for gradients), rodas4 (Rosenbrock) or one of diffrax's",
-                     default="auto",
-                     choices=("auto", "kvaerno3", "kvaerno4", "kvaerno5", "rodas4", "tsit5",
-                              "dopri5", "dopri8")),
-        "root_finder": Spec("choice", "", "stage solves of implicit solvers: newton = "
-                            "Jacobian every iteration (robust), chord = once per stage (cheaper), "
-                            "chord-step = once per step (cheapest in vmapped sweeps)",
-                            default="newton", choices=("newton", "chord", "chord-step")),
+        "name": Spec(
+            "choice",
+            "",
+            "solver: auto (rodas4 for forward solves and sweeps, "
+            "kvaerno5 for gradients), rodas4 (Rosenbrock) or one of diffrax's",
+            default="auto",
+            choices=(
+                "auto",
+                "kvaerno3",
+                "kvaerno4",
+                "kvaerno5",
+                "rodas4",
+                "tsit5",
+                "dopri5",
+                "dopri8",
+            ),
+        ),
+        "root_finder": Spec(
+            "choice",
+            "",
+            "stage solves of implicit solvers: newton = "
+            "Jacobian every iteration (robust), chord = once per stage (cheaper), "
+            "chord-step = once per step (cheapest in vmapped sweeps)",
+            default="newton",
+            choices=("newton", "chord", "chord-step"),
+        ),
         "rtol": Spec("float", "-", "relative tolerance", ">0"),
         "atol": Spec("float", "SI", "absolute tolerance", ">0"),
         "max_steps": Spec("int", "-", "maximum number of solver steps", ">0"),
-        "pcoeff": Spec("float", "-", "PID controller proportional coefficient", ">=0",
-                       default=0.3),
-        "icoeff": Spec("float", "-", "PID controller integral coefficient", ">0",
-                       default=0.3),
+        "pcoeff": Spec("float", "-", "PID controller proportional coefficient", ">=0", default=0.3),
+        "icoeff": Spec("float", "-", "PID controller integral coefficient", ">0", default=0.3),
     },
 }
 # Values kept unused by the other trajectory kinds (they still live in `Path`).
@@ -166,7 +186,9 @@ def validate(raw: Mapping[str, Any]) -> dict[str, dict[str, Any]]:
     for section in raw:
         if section not in SCHEMA:
             raise ConfigError(f"{section}: unknown section; expected one of {', '.join(SCHEMA)}")
-    kind = raw.get("trajectory", {}).get("kind") if isinstance(raw.get("trajectory"), dict) else None
+    kind = (
+        raw.get("trajectory", {}).get("kind") if isinstance(raw.get("trajectory"), dict) else None
+    )
     out: dict[str, dict[str, Any]] = {}
     for section, specs in SCHEMA.items():
         given = raw.get(section, {})
@@ -174,7 +196,9 @@ def validate(raw: Mapping[str, Any]) -> dict[str, dict[str, Any]]:
             raise ConfigError(f"{section}: expected a table [{section}], got {given!r}")
         for key in given:
             if key not in specs:
-                raise ConfigError(f"{section}.{key}: unknown key; expected one of {', '.join(specs)}")
+                raise ConfigError(
+                    f"{section}.{key}: unknown key; expected one of {', '.join(specs)}"
+                )
         vals = {}
         for key, spec in specs.items():
             name = f"{section}.{key}"
@@ -202,13 +226,19 @@ def _cross_checks(c: dict) -> None:
         )
     for i, (p, h) in enumerate(zip(ins, org)):
         if np.linalg.norm(h - p) < _MIN_TENDON:  # body frame = {0} at t = 0
-            raise ConfigError(f"mtu.origins[{i}]: coincides with mtu.insertions[{i}] (zero-length tendon)")
+            raise ConfigError(
+                f"mtu.origins[{i}]: coincides with mtu.insertions[{i}] (zero-length tendon)"
+            )
     sim = c["sim"]
     if sim["save_dt"] > sim["t_end"]:
-        raise ConfigError(f"sim.save_dt: must be <= sim.t_end = {sim['t_end']}, got {sim['save_dt']}")
+        raise ConfigError(
+            f"sim.save_dt: must be <= sim.t_end = {sim['t_end']}, got {sim['save_dt']}"
+        )
     ratio = sim["t_end"] / sim["save_dt"]
     if abs(ratio - round(ratio)) > 1e-9 * ratio:
-        raise ConfigError(f"sim.save_dt: must divide sim.t_end = {sim['t_end']} evenly, got {sim['save_dt']}")
+        raise ConfigError(
+            f"sim.save_dt: must divide sim.t_end = {sim['t_end']} evenly, got {sim['save_dt']}"
+        )
 
 
 def parse_override(text: str) -> tuple[str, Any]:
@@ -232,7 +262,9 @@ def apply_overrides(raw: dict, overrides: Mapping[str, Any] | Iterable[str] | No
     for key, value in items:
         section, _, name = key.partition(".")
         if section not in SCHEMA:
-            raise ConfigError(f"{key}: unknown section {section!r}; expected one of {', '.join(SCHEMA)}")
+            raise ConfigError(
+                f"{key}: unknown section {section!r}; expected one of {', '.join(SCHEMA)}"
+            )
         if name not in SCHEMA[section]:
             raise ConfigError(f"{key}: unknown key; expected one of {', '.join(SCHEMA[section])}")
         raw.setdefault(section, {})[name] = value
@@ -241,8 +273,11 @@ def apply_overrides(raw: dict, overrides: Mapping[str, Any] | Iterable[str] | No
 
 def case_names() -> list[str]:
     """Names of the shipped cases (package data `jaxphal/configs/*.toml`)."""
-    return sorted(p.name[:-5] for p in resources.files("jaxphal.configs").iterdir()
-                  if p.name.endswith(".toml"))
+    return sorted(
+        p.name[:-5]
+        for p in resources.files("jaxphal.configs").iterdir()
+        if p.name.endswith(".toml")
+    )
 
 
 def case_path(case: str | os.PathLike) -> pathlib.Path:
@@ -287,7 +322,10 @@ def from_dict(raw: Mapping[str, Any]) -> Config:
         ),
         path=Path(
             kind=path["kind"],
-            **{k: f(path[k]) for k in ("amplitude", "t_start", "rise", "dwell", "fall", "radius", "rpm")},
+            **{
+                k: f(path[k])
+                for k in ("amplitude", "t_start", "rise", "dwell", "fall", "radius", "rpm")
+            },
         ),
         gravity=f(sim["gravity"]),
         command=Command(f(cmd["offsets"]).reshape(-1, 3), f(sim["t_end"])),
@@ -334,11 +372,21 @@ def to_dict(config: Config) -> dict[str, dict[str, Any]]:
         "controller": {k: py(getattr(p.controller, k)) for k in SCHEMA["controller"]},
         "mtu": {k: py(getattr(p.mtu, k)) for k in SCHEMA["mtu"]},
         "trajectory": traj,
-        "sim": {"t_end": o.t_end, "save_dt": o.save_dt, "gravity": py(p.gravity), "energy": o.energy},
+        "sim": {
+            "t_end": o.t_end,
+            "save_dt": o.save_dt,
+            "gravity": py(p.gravity),
+            "energy": o.energy,
+        },
         "command": {"offsets": py(p.command.offsets)},
         "solver": {
-            "name": o.solver, "root_finder": o.root_finder, "rtol": o.rtol, "atol": o.atol, "max_steps": o.max_steps,
-            "pcoeff": o.pcoeff, "icoeff": o.icoeff,
+            "name": o.solver,
+            "root_finder": o.root_finder,
+            "rtol": o.rtol,
+            "atol": o.atol,
+            "max_steps": o.max_steps,
+            "pcoeff": o.pcoeff,
+            "icoeff": o.icoeff,
         },
     }
 
@@ -381,7 +429,8 @@ TRACED = tuple(
     for s, specs in SCHEMA.items()
     if s not in ("solver",)
     for k, spec in specs.items()
-    if spec.kind in ("float", "vec3", "points") and (s, k) not in (("sim", "t_end"), ("sim", "save_dt"))
+    if spec.kind in ("float", "vec3", "points")
+    and (s, k) not in (("sim", "t_end"), ("sim", "save_dt"))
 )
 
 
@@ -390,9 +439,7 @@ _INDEXED = re.compile(r"^(?P<path>[a-z_]+\.[a-z_]+)(?:\[(?P<idx>\d+(?:,\d+)*)\])
 
 def _getter(path: str):
     if path not in TRACED:
-        raise ConfigError(
-            f"{path}: not a traced parameter; expected one of {', '.join(TRACED)}"
-        )
+        raise ConfigError(f"{path}: not a traced parameter; expected one of {', '.join(TRACED)}")
     section, key = path.split(".")
     if (section, key) == ("sim", "gravity"):
         return lambda p: p.gravity
@@ -410,9 +457,12 @@ def _parse(params: Params, name: str):
     if idx:
         shape = get(params).shape
         if len(idx) != len(shape) or any(i >= n for i, n in zip(idx, shape)):
-            raise ConfigError(f"{name}: {m['path']} has shape {tuple(shape)}; index it with "
-                              f"{len(shape)} number(s) below {tuple(shape)}" if shape else
-                              f"{name}: {m['path']} is a scalar; give no index")
+            raise ConfigError(
+                f"{name}: {m['path']} has shape {tuple(shape)}; index it with "
+                f"{len(shape)} number(s) below {tuple(shape)}"
+                if shape
+                else f"{name}: {m['path']} is a scalar; give no index"
+            )
     return get, idx
 
 

@@ -75,11 +75,11 @@ class Body(eqx.Module):
     at a few rad/s.
     """
 
-    p: Float[Array, "3"]  # linear momentum [kg m/s], {0}
-    l_b: Float[Array, "3"]  # angular momentum about C [kg m^2/s], body axes (h = R l_b)
+    p: Float[Array, 3]  # linear momentum [kg m/s], {0}
+    l_b: Float[Array, 3]  # angular momentum about C [kg m^2/s], body axes (h = R l_b)
     rot: Float[Array, "3 3"]  # R, body to {0}
-    r_c: Float[Array, "3"]  # position of C [m], {0}
-    theta: Float[Array, "3"]  # rotational-coupling displacement theta_b [rad], body axes
+    r_c: Float[Array, 3]  # position of C [m], {0}
+    theta: Float[Array, 3]  # rotational-coupling displacement theta_b [rad], body axes
 
 
 class Muscles(eqx.Module):
@@ -96,8 +96,8 @@ class Ledger(eqx.Module):
 
     work_drive: Float[Array, ""]  # int F_dv . v_d dt (flow source on the virtual tip)
     work_mtc: Float[Array, " n"]  # int F_CF s_dot dt per MTU (controller effort sources)
-    joint_t: Float[Array, "2"]  # translational dampers (virtual, real)
-    joint_r: Float[Array, "2"]  # rotational dampers (virtual, real)
+    joint_t: Float[Array, 2]  # translational dampers (virtual, real)
+    joint_r: Float[Array, 2]  # rotational dampers (virtual, real)
     drive: Float[Array, ""]  # drive damper R_d
     de: Float[Array, " n"]  # MTU damping elements R_DE
 
@@ -108,7 +108,7 @@ class State(eqx.Module):
     integrates what both do. Rodas4 relies on this order (`solve`'s `blocks`)."""
 
     virtual: Body
-    q_d: Float[Array, "3"]  # drive spring displacement [m]
+    q_d: Float[Array, 3]  # drive spring displacement [m]
     real: Body
     mtu: Muscles
     ledger: Ledger | None  # None when energy accounting is off
@@ -137,9 +137,9 @@ def initial_state(params: Params, energy: bool = True) -> State:
 class Kinematics(eqx.Module):
     """Velocities and body-point positions of one phalange."""
 
-    omega: Float[Array, "3"]  # angular velocity [rad/s], {0}
-    v_c: Float[Array, "3"]  # velocity of C [m/s]
-    omega_b: Float[Array, "3"]  # angular velocity in body axes [rad/s]
+    omega: Float[Array, 3]  # angular velocity [rad/s], {0}
+    v_c: Float[Array, 3]  # velocity of C [m/s]
+    omega_b: Float[Array, 3]  # angular velocity in body axes [rad/s]
 
 
 def _kinematics(b: Body, params: Params) -> Kinematics:
@@ -181,15 +181,15 @@ def _body_rates(b: Body, k: Kinematics, force, moment, couple) -> Body:
 class Aux(eqx.Module):
     """Derived quantities at one instant (all SI); n = number of MTUs."""
 
-    desired_tip: Float[Array, "3"]
-    command_tip: Float[Array, "3"]  # desired_tip + command offset
-    virtual_tip: Float[Array, "3"]
-    real_tip: Float[Array, "3"]
+    desired_tip: Float[Array, 3]
+    command_tip: Float[Array, 3]  # desired_tip + command offset
+    virtual_tip: Float[Array, 3]
+    real_tip: Float[Array, 3]
     insertion: Float[Array, "n 3"]  # real insertion points P_i in {0}
     virtual_insertion: Float[Array, "n 3"]
     tendon_length: Float[Array, " n"]  # |H_i - P_i|
     virtual_tendon_length: Float[Array, " n"]
-    f_dv: Float[Array, "3"]  # drive force on the virtual tip
+    f_dv: Float[Array, 3]  # drive force on the virtual tip
     f_cf: Float[Array, " n"]
     f_se: Float[Array, " n"]
     f_pe: Float[Array, " n"]
@@ -224,9 +224,9 @@ class Virtual(eqx.Module):
     """The virtual phalange driven at its tip (docs/model.md Sec. 4): rates and forces."""
 
     d_body: Body
-    qd_dot: Float[Array, "3"]  # drive spring rate [m/s]
-    f_dv: Float[Array, "3"]  # drive force on the virtual tip [N]
-    tip: Float[Array, "3"]  # virtual tip position [m]
+    qd_dot: Float[Array, 3]  # drive spring rate [m/s]
+    f_dv: Float[Array, 3]  # drive force on the virtual tip [N]
+    tip: Float[Array, 3]  # virtual tip position [m]
     joint_energy: Float[Array, ""]  # [J]
     heat_t: Float[Array, ""]  # translational damper heat rate [W]
     heat_r: Float[Array, ""]  # rotational damper heat rate [W]
@@ -287,8 +287,18 @@ def actuated_real(
         couple,
     )
     return Actuated(
-        d_body, s_dm - qpe_dot - tendon.speed, qpe_dot, f_cf - f_se,
-        f_se, f_pe, f_de, s_dm, strain, e_joint, h_t, h_r,
+        d_body,
+        s_dm - qpe_dot - tendon.speed,
+        qpe_dot,
+        f_cf - f_se,
+        f_se,
+        f_pe,
+        f_de,
+        s_dm,
+        strain,
+        e_joint,
+        h_t,
+        h_r,
     )
 
 

@@ -27,10 +27,12 @@ VIEWS = {
     "radial": np.array([[1.0, 0, 0], [0, 1, 0]]),
     "volar": np.array([[0, 0, 1.0], [0, 1, 0]]),
     "distal": np.array([[1.0, 0, 0], [0, 0, 1]]),
-    "oblique": np.array([
-        [-np.sin(_AZ), 0.0, np.cos(_AZ)],
-        [-np.cos(_AZ) * np.sin(_EL), np.cos(_EL), -np.sin(_AZ) * np.sin(_EL)],
-    ]),
+    "oblique": np.array(
+        [
+            [-np.sin(_AZ), 0.0, np.cos(_AZ)],
+            [-np.cos(_AZ) * np.sin(_EL), np.cos(_EL), -np.sin(_AZ) * np.sin(_EL)],
+        ]
+    ),
 }
 _LABELS = {"radial": ("X0", "Y0"), "volar": ("Z0", "Y0"), "distal": ("X0", "Z0")}
 
@@ -123,8 +125,14 @@ def posture_axes(ax, view="oblique", length: float = 0.04, fontsize: float = 7) 
     for y in yticks:
         line((-w, y, -w), (-w, y, w), **grid)
         line((-w, y, w), (w, y, w), **grid)
-    for p, q in (((-w, 0, -w), (w, 0, -w)), ((w, 0, -w), (w, 0, w)), ((w, 0, w), (w, h, w)),
-                 ((-w, 0, w), (w, 0, w)), ((-w, 0, -w), (-w, 0, w)), ((-w, 0, w), (-w, h, w))):
+    for p, q in (
+        ((-w, 0, -w), (w, 0, -w)),
+        ((w, 0, -w), (w, 0, w)),
+        ((w, 0, w), (w, h, w)),
+        ((-w, 0, w), (w, 0, w)),
+        ((-w, 0, -w), (-w, 0, w)),
+        ((-w, 0, w), (-w, h, w)),
+    ):
         line(p, q, **edge)
     txt = dict(fontsize=fontsize, color="0.3")
     off = 0.12 * w
@@ -152,9 +160,24 @@ def posture_axes(ax, view="oblique", length: float = 0.04, fontsize: float = 7) 
     ax.set_axis_off()
 
 
-def draw_posture(ax, base, tip, origins, insertions, *, virtual_base=None, virtual_tip=None,
-                 forces=None, f_scale=None, target=None, view="oblique", alpha=1.0,
-                 artists=None, animated=False, labels=False) -> dict:
+def draw_posture(
+    ax,
+    base,
+    tip,
+    origins,
+    insertions,
+    *,
+    virtual_base=None,
+    virtual_tip=None,
+    forces=None,
+    f_scale=None,
+    target=None,
+    view="oblique",
+    alpha=1.0,
+    artists=None,
+    animated=False,
+    labels=False,
+) -> dict:
     """Draw one posture into a 2-D matplotlib Axes, from plain arrays in {0} [m]: the
     real phalange base -> tip (solid), optionally the virtual one (dashed), the tendons
     origin H_i -> insertion P_i (MTU i in colour C{i+2}; with `forces` [N] their width
@@ -178,16 +201,42 @@ def draw_posture(ax, base, tip, origins, insertions, *, virtual_base=None, virtu
     if artists is None:
         kw = dict(animated=animated)
         artists = {
-            "tendons": [ax.plot([], [], color=f"C{k + 2}", solid_capstyle="round",
-                                label=f"MTU {k + 1}" if labels else None, **kw)[0]
-                        for k in range(n)],
+            "tendons": [
+                ax.plot(
+                    [],
+                    [],
+                    color=f"C{k + 2}",
+                    solid_capstyle="round",
+                    label=f"MTU {k + 1}" if labels else None,
+                    **kw,
+                )[0]
+                for k in range(n)
+            ],
             "origins": ax.plot([], [], "s", color="0.4", ms=3, alpha=alpha, **kw)[0],
-            "real": ax.plot([], [], "-", color="C0", lw=3, alpha=alpha, solid_capstyle="round",
-                            label="real" if labels else None, **kw)[0],
-            "virtual": ax.plot([], [], "--", color="C1", lw=1.5, alpha=alpha,
-                               label="virtual" if labels else None, **kw)[0],
-            "target": ax.plot([], [], "x", color="k", ms=6, mew=1.5,
-                              label="desired tip" if labels else None, **kw)[0],
+            "real": ax.plot(
+                [],
+                [],
+                "-",
+                color="C0",
+                lw=3,
+                alpha=alpha,
+                solid_capstyle="round",
+                label="real" if labels else None,
+                **kw,
+            )[0],
+            "virtual": ax.plot(
+                [],
+                [],
+                "--",
+                color="C1",
+                lw=1.5,
+                alpha=alpha,
+                label="virtual" if labels else None,
+                **kw,
+            )[0],
+            "target": ax.plot(
+                [], [], "x", color="k", ms=6, mew=1.5, label="desired tip" if labels else None, **kw
+            )[0],
         }
     for k, line in enumerate(artists["tendons"]):
         line.set_data(*seg(origins[k], insertions[k]))
@@ -206,9 +255,14 @@ def _pose(traj, i):
     """draw_posture's arrays for save index i of a trajectory."""
     base = 2 * traj.real_com[i] - traj.real_tip[i]
     vbase = 2 * traj.virtual_com[i] - traj.virtual_tip[i]
-    return dict(base=base, tip=traj.real_tip[i], origins=traj.origins,
-                insertions=traj.insertion[i], virtual_base=vbase,
-                virtual_tip=traj.virtual_tip[i])
+    return dict(
+        base=base,
+        tip=traj.real_tip[i],
+        origins=traj.origins,
+        insertions=traj.insertion[i],
+        virtual_base=vbase,
+        virtual_tip=traj.virtual_tip[i],
+    )
 
 
 def _length(traj) -> float:
@@ -235,23 +289,38 @@ def postures(traj, path: Path, kind: str, n_poses: int = 7) -> None:
     ax = fig.add_subplot(grid[0])
     posture_axes(ax, "oblique", _length(traj))
     for j, i in enumerate(idx):
-        a = draw_posture(ax, **_pose(traj, i), alpha=0.3 + 0.7 * j / max(len(idx) - 1, 1),
-                         labels=j == len(idx) - 1)
-    ax.plot(*_proj(VIEWS["oblique"], traj.desired_tip), ":", color="k", lw=1,
-            label="desired tip path")
+        a = draw_posture(
+            ax,
+            **_pose(traj, i),
+            alpha=0.3 + 0.7 * j / max(len(idx) - 1, 1),
+            labels=j == len(idx) - 1,
+        )
+    ax.plot(
+        *_proj(VIEWS["oblique"], traj.desired_tip), ":", color="k", lw=1, label="desired tip path"
+    )
     x0, x1 = ax.get_xlim()
     ax.set_xlim(x0 - 0.3 * (x1 - x0), x1)  # room for the legend, left of the box
-    ax.legend(handles=[a["real"], a["virtual"], ax.lines[-1], *a["tendons"]], loc="upper left",
-              fontsize=8, frameon=False)
-    ax.set_title(f"Postures at {len(idx)} points of the path: real (solid), virtual (dashed), "
-                 "tendons", fontsize=11)
+    ax.legend(
+        handles=[a["real"], a["virtual"], ax.lines[-1], *a["tendons"]],
+        loc="upper left",
+        fontsize=8,
+        frameon=False,
+    )
+    ax.set_title(
+        f"Postures at {len(idx)} points of the path: real (solid), virtual (dashed), tendons",
+        fontsize=11,
+    )
     (i, j), view = _PLANES.get(kind, ((0, 2), "distal"))
     ax2 = fig.add_subplot(grid[1])
     for name, style in (("virtual_tip", "--"), ("real_tip", "-"), ("desired_tip", ":")):
         p = getattr(traj, name) * MM
         ax2.plot(p[:, i], p[:, j], style, label=name.replace("_", " "))
-    ax2.set(xlabel=f"{'XYZ'[i]}0 [mm]", ylabel=f"{'XYZ'[j]}0 [mm]", aspect="equal",
-            title=f"Tip paths, {view} view")
+    ax2.set(
+        xlabel=f"{'XYZ'[i]}0 [mm]",
+        ylabel=f"{'XYZ'[j]}0 [mm]",
+        aspect="equal",
+        title=f"Tip paths, {view} view",
+    )
     ax2.legend(fontsize=8, loc="best")
     ax2.grid(alpha=0.3)
     _save(fig, path)
@@ -259,8 +328,12 @@ def postures(traj, path: Path, kind: str, n_poses: int = 7) -> None:
 
 def com(traj, path: Path) -> None:
     """Figs. 8 / 14 / 19: COM of the virtual and the real phalange."""
-    fig, axes = _figure((7, 6), 3, sharex=True,
-                        adjust=dict(left=0.12, right=0.97, bottom=0.09, top=0.94, hspace=0.22))
+    fig, axes = _figure(
+        (7, 6),
+        3,
+        sharex=True,
+        adjust=dict(left=0.12, right=0.97, bottom=0.09, top=0.94, hspace=0.22),
+    )
     for k, ax in enumerate(axes):
         ax.plot(traj.t, traj.virtual_com[:, k] * MM, "--", label="virtual")
         ax.plot(traj.t, traj.real_com[:, k] * MM, "-", lw=1, label="real")
@@ -304,8 +377,9 @@ def mtc_se(traj, path: Path) -> None:
 def pe(traj, path: Path) -> None:
     """Figs. 10 / 16 / 21: PE extensions and PE forces."""
     n = traj.q_se.shape[1]
-    fig, axes = _figure((11, 5.5), 2, 2, sharex=True,
-                        adjust=dict(_GRID_ADJUST, bottom=0.1, top=0.89))
+    fig, axes = _figure(
+        (11, 5.5), 2, 2, sharex=True, adjust=dict(_GRID_ADJUST, bottom=0.1, top=0.89)
+    )
     rows = [(traj.q_pe * MM, "q_PE [mm]"), (traj.f_pe, "F_PE [N]")]
     for col, mtus in enumerate(_split(n)):
         _per_mtu(axes[:, col], traj.t, rows, mtus)
@@ -319,8 +393,12 @@ def energy(traj, path: Path) -> None:
     e = traj.energy
     tot = lambda d: sum(v.reshape(len(traj.t), -1).sum(1) for v in d.values())  # noqa: E731
     stored = tot(e.stored)
-    fig, axes = _figure((7, 5.5), 2, sharex=True,
-                        adjust=dict(left=0.13, right=0.97, bottom=0.1, top=0.93, hspace=0.2))
+    fig, axes = _figure(
+        (7, 5.5),
+        2,
+        sharex=True,
+        adjust=dict(left=0.13, right=0.97, bottom=0.1, top=0.93, hspace=0.2),
+    )
     axes[0].plot(traj.t, tot(e.input) * 1e3, label="work in (drive + MTCs)")
     axes[0].plot(traj.t, (stored - stored[0]) * 1e3, label="stored - stored(0)")
     axes[0].plot(traj.t, tot(e.dissipated) * 1e3, label="dissipated")
@@ -334,15 +412,19 @@ def energy(traj, path: Path) -> None:
     _save(fig, path)
 
 
-def animation_frames(traj, frames: int = 60, kind: str | None = None, size=(800, 400),
-                     dpi: int = 100) -> list[np.ndarray]:
+def animation_frames(
+    traj, frames: int = 60, kind: str | None = None, size=(800, 400), dpi: int = 100
+) -> list[np.ndarray]:
     """RGB frames (h, w, 3 uint8) of both phalanges and the tendons over the run: the
     oblique 3-D view and the plane of the motion (`kind`, as in `postures`), on fixed
     axes; only the moving artists are redrawn per frame (blitting on an Agg canvas)."""
     traj = _np(traj)
     idx = np.linspace(0, len(traj.t) - 1, frames).round().astype(int)
-    fig = _figure((size[0] / dpi, size[1] / dpi), dpi=dpi,
-                  adjust=dict(left=0.0, right=0.99, bottom=0.1, top=0.86, wspace=0.1))
+    fig = _figure(
+        (size[0] / dpi, size[1] / dpi),
+        dpi=dpi,
+        adjust=dict(left=0.0, right=0.99, bottom=0.1, top=0.86, wspace=0.1),
+    )
     length = _length(traj)
     plane = _PLANES.get(kind, ((0, 2), "distal"))[1]
     f_scale = float(np.max(np.abs(traj.f_se))) or 1.0
@@ -353,16 +435,30 @@ def animation_frames(traj, frames: int = 60, kind: str | None = None, size=(800,
         ax.plot(*_proj(view_matrix(view), traj.desired_tip), ":", color="0.5", lw=0.8)
         panels.append((ax, view))
     panels[1][0].set_title(f"{plane} view", fontsize=8)
-    fig.suptitle("Phalange: real (solid), virtual (dashed); tendons H_i -> P_i, width ~ SE force",
-                 fontsize=8, x=0.01, y=0.985, ha="left")
+    fig.suptitle(
+        "Phalange: real (solid), virtual (dashed); tendons H_i -> P_i, width ~ SE force",
+        fontsize=8,
+        x=0.01,
+        y=0.985,
+        ha="left",
+    )
     step = (traj.t[-1] - traj.t[0]) / max(frames - 1, 1)  # enough digits to tell frames apart
     digits = int(np.clip(np.ceil(-np.log10(step)), 1, 6)) if step > 0 else 1
     clock = fig.text(0.98, 0.98, "", fontsize=9, ha="right", va="top", animated=True)
-    art = [draw_posture(ax, **_pose(traj, idx[0]), view=view, animated=True, labels=c == 0)
-           for c, (ax, view) in enumerate(panels)]
-    fig.legend(handles=[art[0]["real"], art[0]["virtual"], art[0]["target"], *art[0]["tendons"]],
-               loc="upper left", bbox_to_anchor=(0.01, 0.955), ncol=3 + len(art[0]["tendons"]),
-               fontsize=6.5, frameon=False, handlelength=1.8, columnspacing=1.2)
+    art = [
+        draw_posture(ax, **_pose(traj, idx[0]), view=view, animated=True, labels=c == 0)
+        for c, (ax, view) in enumerate(panels)
+    ]
+    fig.legend(
+        handles=[art[0]["real"], art[0]["virtual"], art[0]["target"], *art[0]["tendons"]],
+        loc="upper left",
+        bbox_to_anchor=(0.01, 0.955),
+        ncol=3 + len(art[0]["tendons"]),
+        fontsize=6.5,
+        frameon=False,
+        handlelength=1.8,
+        columnspacing=1.2,
+    )
     canvas = fig.canvas
     canvas.draw()
     background = canvas.copy_from_bbox(fig.bbox)
@@ -370,8 +466,15 @@ def animation_frames(traj, frames: int = 60, kind: str | None = None, size=(800,
     for i in idx:
         canvas.restore_region(background)
         for (ax, view), a in zip(panels, art):
-            draw_posture(ax, **_pose(traj, i), forces=traj.f_se[i], f_scale=f_scale,
-                         target=traj.desired_tip[i], view=view, artists=a)
+            draw_posture(
+                ax,
+                **_pose(traj, i),
+                forces=traj.f_se[i],
+                f_scale=f_scale,
+                target=traj.desired_tip[i],
+                view=view,
+                artists=a,
+            )
             for artist in (*a["tendons"], a["origins"], a["real"], a["virtual"], a["target"]):
                 ax.draw_artist(artist)
         clock.set_text(f"t = {traj.t[i]:5.{digits}f} s")
@@ -387,10 +490,17 @@ def write_gif(frames, path: Path, fps: float = 12.0) -> None:
 
     sample = np.concatenate([frames[0], frames[len(frames) // 2], frames[-1]], axis=0)
     palette = Image.fromarray(sample).quantize(colors=255, method=Image.Quantize.MEDIANCUT)
-    images = [Image.fromarray(f).quantize(palette=palette, dither=Image.Dither.NONE)
-              for f in frames]
-    images[0].save(path, save_all=True, append_images=images[1:],
-                   duration=round(1000 / fps), loop=0, optimize=False)
+    images = [
+        Image.fromarray(f).quantize(palette=palette, dither=Image.Dither.NONE) for f in frames
+    ]
+    images[0].save(
+        path,
+        save_all=True,
+        append_images=images[1:],
+        duration=round(1000 / fps),
+        loop=0,
+        optimize=False,
+    )
 
 
 def animation(traj, path: Path, frames: int = 60, kind: str | None = None) -> None:
@@ -419,8 +529,12 @@ def tip_paths(before, after, path: Path, kind: str) -> None:
     if np.abs(after.command_tip - after.desired_tip).max() > 0:
         ax.plot(*(after.command_tip[:, [i, j]] * MM).T, "--", lw=1, label="optimised command")
     rms = lambda tr: np.sqrt(np.mean(np.sum((tr.real_tip - tr.desired_tip) ** 2, 1))) * MM  # noqa: E731
-    ax.set(xlabel=f"{'XYZ'[i]}0 [mm]", ylabel=f"{'XYZ'[j]}0 [mm]", aspect="equal",
-           title=f"Tip vs desired path ({view} view): RMS {rms(before):.3g} -> {rms(after):.3g} mm")
+    ax.set(
+        xlabel=f"{'XYZ'[i]}0 [mm]",
+        ylabel=f"{'XYZ'[j]}0 [mm]",
+        aspect="equal",
+        title=f"Tip vs desired path ({view} view): RMS {rms(before):.3g} -> {rms(after):.3g} mm",
+    )
     ax.legend(fontsize=8)
     ax.grid(alpha=0.3)
     _save(fig, path, tight=True)
@@ -432,8 +546,11 @@ def sensitivity_bars(rows, metrics, path: Path, values, top: int = 12) -> None:
     for ax, m in zip(np.atleast_1d(axes), metrics):
         key = f"elasticity_{m}"
         best = sorted(rows, key=lambda r: -abs(r[key]))[:top][::-1]
-        ax.barh([r["parameter"] for r in best], [r[key] for r in best],
-                color=["C3" if r[key] > 0 else "C0" for r in best])
+        ax.barh(
+            [r["parameter"] for r in best],
+            [r[key] for r in best],
+            color=["C3" if r[key] > 0 else "C0" for r in best],
+        )
         ax.set(title=f"{m} = {values[m]:.3g}", xlabel="d log metric / d log parameter")
         ax.axvline(0, color="k", lw=0.5)
         ax.tick_params(axis="y", labelsize=7)
@@ -474,8 +591,9 @@ def sweep_figures(table, paths, out: Path, factorial: bool) -> list[str]:
     for ax, name in zip(axes.ravel(), SWEEP_METRICS):
         grid = np.full((ys.size, xs.size), np.nan)
         grid[iy[ok], ix[ok]] = table[name][ok]
-        mesh = ax.pcolormesh(_edges(xs), _edges(ys), grid, shading="flat", cmap="viridis",
-                             norm=_norm(grid))
+        mesh = ax.pcolormesh(
+            _edges(xs), _edges(ys), grid, shading="flat", cmap="viridis", norm=_norm(grid)
+        )
         ax.plot(table[paths[0]][~ok], table[paths[1]][~ok], "rx", ms=6)
         fig.colorbar(mesh, ax=ax, label=name)
         ax.set(xlabel=paths[0], ylabel=paths[1], title=name)

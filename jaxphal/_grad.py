@@ -20,8 +20,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import _metrics
-from . import cache
+from . import _metrics, cache
 from ._config import SCHEMA, ConfigError, get_param, set_param
 from ._params import Config, Options, Params
 from ._solve import Trajectory, solve
@@ -68,8 +67,10 @@ class Objective:
             name, _, w = item.partition("=")
             name = name.strip()
             if name not in _metrics.LOSSES:
-                raise ConfigError(f"--loss: unknown loss {name!r}; expected default or one of "
-                                  f"{', '.join(_metrics.LOSSES)}")
+                raise ConfigError(
+                    f"--loss: unknown loss {name!r}; expected default or one of "
+                    f"{', '.join(_metrics.LOSSES)}"
+                )
             try:
                 weights.append((name, float(w) if w else 1.0))
             except ValueError:
@@ -87,8 +88,9 @@ class Objective:
 
     @property
     def label(self) -> str:
-        return " + ".join(f"{w:g} {n}" + (" (normalised)" if self.normalise else "")
-                          for n, w in self.weights)
+        return " + ".join(
+            f"{w:g} {n}" + (" (normalised)" if self.normalise else "") for n, w in self.weights
+        )
 
 
 # Tracking against effort beyond pre-tension: higher gains track better but work harder.
@@ -170,8 +172,9 @@ def loss_scales(config: Config, objective: Objective) -> dict | None:
     if not objective.normalise:
         return None
     args = (config.params,)
-    exe = cache.compiled("loss_terms", _terms_fn(config.options, objective), args,
-                         static=(config.options, objective))
+    exe = cache.compiled(
+        "loss_terms", _terms_fn(config.options, objective), args, static=(config.options, objective)
+    )
     scales = {k: float(v) for k, v in exe(*args).items()}
     for k, v in scales.items():
         if not (v > 0 and math.isfinite(v)):
@@ -200,13 +203,16 @@ def _gradient_fn(options: Options, space: ParamSpace, objective: Objective, mode
     """jit((z, params, scales) -> (J, dJ/dz, terms)) in the AD mode `mode`."""
     fn = objective_fn(options, space, objective, mode)
     if mode == "forward":
+
         def value_grad(z, params, scales):
             grad, terms = jax.jacfwd(fn, has_aux=True)(z, params, scales)
             return objective.combine(terms, scales), grad, terms
     else:
+
         def value_grad(z, params, scales):
             (value, terms), grad = jax.value_and_grad(fn, has_aux=True)(z, params, scales)
             return value, grad, terms
+
     return jax.jit(value_grad)
 
 
@@ -214,8 +220,12 @@ def compiled_gradient(config: Config, space: ParamSpace, objective: Objective, m
     """The compiled (z, params, scales) -> (J, dJ/dz, terms) for `config`, through the
     cache of compiled programs (`jaxphal.cache`)."""
     args = (space.to_z(config.params), config.params, _scales_arg(scales))
-    return cache.compiled(f"gradient_{mode}", _gradient_fn(config.options, space, objective, mode),
-                          args, static=(config.options, space, objective, mode))
+    return cache.compiled(
+        f"gradient_{mode}",
+        _gradient_fn(config.options, space, objective, mode),
+        args,
+        static=(config.options, space, objective, mode),
+    )
 
 
 def value_and_grad(config: Config, wrt: Sequence[str], objective: Objective, mode: str = "auto"):
@@ -230,7 +240,8 @@ def value_and_grad(config: Config, wrt: Sequence[str], objective: Objective, mod
     scales = loss_scales(config, objective)
     z = space.to_z(config.params)
     value, grad, terms = compiled_gradient(config, space, objective, mode, scales)(
-        z, config.params, _scales_arg(scales))
+        z, config.params, _scales_arg(scales)
+    )
     grads = [g.reshape(shape) for g, shape in zip(jnp.split(grad, space.offsets), space.shapes)]
     return value, dict(zip(space.paths, grads)), mode, terms
 
@@ -314,24 +325,39 @@ def tune(
             value, grad = math.nan, None
             failure = runtime_reason(e)
         if grad is None:
-            rows.append([step, value, *(math.nan for _ in terms_names), *values_of(z),
-                         math.nan])
+            rows.append([step, value, *(math.nan for _ in terms_names), *values_of(z), math.nan])
             write_atomic(out / "history.csv", csv_text(header, rows))
             stopped = f"step {step}: the solve failed inside the gradient ({failure})"
             break
-        rows.append([step, value, *(float(terms[n]) for n in terms_names), *values_of(z),
-                     float(np.linalg.norm(grad))])
+        rows.append(
+            [
+                step,
+                value,
+                *(float(terms[n]) for n in terms_names),
+                *values_of(z),
+                float(np.linalg.norm(grad)),
+            ]
+        )
         if not (math.isfinite(value) and np.isfinite(grad).all()):
             write_atomic(out / "history.csv", csv_text(header, rows))
-            stopped = (f"step {step}: non-finite {'loss' if not math.isfinite(value) else 'gradient'}"
-                       " (the solve failed or diverged at these parameters)")
+            stopped = (
+                f"step {step}: non-finite {'loss' if not math.isfinite(value) else 'gradient'}"
+                " (the solve failed or diverged at these parameters)"
+            )
             break
         if best is None or value < best[0]:
             best = (value, z)
             tuned = Config(space.apply(config.params, z), config.options)
-            write_atomic(out / "best.toml", dumps(tuned, header=(
-                f"Tuned by `jaxphal tune` from {source or 'a config'}: step {step}, "
-                f"objective {objective.label} = {value:.6g}")))
+            write_atomic(
+                out / "best.toml",
+                dumps(
+                    tuned,
+                    header=(
+                        f"Tuned by `jaxphal tune` from {source or 'a config'}: step {step}, "
+                        f"objective {objective.label} = {value:.6g}"
+                    ),
+                ),
+            )
         write_atomic(out / "history.csv", csv_text(header, rows))
         bar.set_postfix(loss=f"{value:.4g}")
         updates, state = opt.update(jnp.asarray(grad), state, z)
@@ -346,7 +372,7 @@ def tune(
         "best_loss": best[0] if best else None,
         "improvement": (1 - best[0] / initial) if best and initial else None,
         "initial_terms": {n: rows[0][2 + i] for i, n in enumerate(terms_names)},
-        "initial": dict(zip(names, rows[0][2 + len(terms_names):-1])),
+        "initial": dict(zip(names, rows[0][2 + len(terms_names) : -1])),
         "best": dict(zip(names, values_of(best[1]).tolist())) if best else None,
         "stopped": stopped,
     }

@@ -75,8 +75,10 @@ def _substitute(cols, perm, b):
 
 
 def _broadcast(axis_size, in_batched, args):
-    return tuple(a if b else jnp.broadcast_to(a, (axis_size, *jnp.shape(a)))
-                 for a, b in zip(args, in_batched))
+    return tuple(
+        a if b else jnp.broadcast_to(a, (axis_size, *jnp.shape(a)))
+        for a, b in zip(args, in_batched)
+    )
 
 
 @custom_vmap

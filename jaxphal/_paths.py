@@ -32,9 +32,7 @@ def desired_angle(t, path: Path):
     return angle, rate
 
 
-def desired_tip(
-    t, path: Path, phalange: Phalange
-) -> tuple[Float[Array, "3"], Float[Array, "3"]]:
+def desired_tip(t, path: Path, phalange: Phalange) -> tuple[Float[Array, 3], Float[Array, 3]]:
     """Desired tip position [m] and velocity v_d(t) [m/s] in {0}.
 
     Flexion: counter-clockwise about Z0 (tip toward -X0); adduction: clockwise about X0
@@ -59,8 +57,6 @@ def desired_tip(
     return pos, vel
 
 
-
-
 def command_offset(t, command: Command, t_start):
     """Offset [m] and its rate [m/s] of the commanded tip path at time t.
 
@@ -80,7 +76,12 @@ def command_offset(t, command: Command, t_start):
     x = jnp.clip((t - t_start) / h, 0.0, k - 1e-12)
     i = jnp.floor(x).astype(int)
     u = x - i
-    h00, h10, h01, h11 = 2 * u**3 - 3 * u**2 + 1, u**3 - 2 * u**2 + u, -2 * u**3 + 3 * u**2, u**3 - u**2
+    h00, h10, h01, h11 = (
+        2 * u**3 - 3 * u**2 + 1,
+        u**3 - 2 * u**2 + u,
+        -2 * u**3 + 3 * u**2,
+        u**3 - u**2,
+    )
     d00, d10, d01, d11 = 6 * u**2 - 6 * u, 3 * u**2 - 4 * u + 1, -6 * u**2 + 6 * u, 3 * u**2 - 2 * u
     p0, p1, m0, m1 = values[i], values[i + 1], slopes[i] * h, slopes[i + 1] * h
     pos = h00 * p0 + h10 * m0 + h01 * p1 + h11 * m1

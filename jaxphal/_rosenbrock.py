@@ -48,8 +48,13 @@ _CC = [  # C_ij, j < i
     [-2.430093356833875, -0.2063599157091915],
     [-0.1073529058151375, -9.594562251023355, -20.47028614809616],
     [7.496443313967647, -10.24680431464352, -33.99990352819905, 11.70890893206160],
-    [8.083246795921522, -7.981132988064893, -31.52159432874371, 16.31930543123136,
-     -6.058818238834054],
+    [
+        8.083246795921522,
+        -7.981132988064893,
+        -31.52159432874371,
+        16.31930543123136,
+        -6.058818238834054,
+    ],
 ]
 
 
@@ -121,7 +126,7 @@ class Rodas4(dfx.AbstractAdaptiveSolver):
                 xs.append(lu_solve(lu, ri, self.batching))
             x = jnp.concatenate(xs)
             if bounds[-1] < n:  # the quadrature: W = I / (gamma h) there
-                tail = r[bounds[-1]:] + jnp.sum(jac[bounds[-1]:] * x, axis=1)
+                tail = r[bounds[-1] :] + jnp.sum(jac[bounds[-1] :] * x, axis=1)
                 x = jnp.concatenate([x, (_GAMMA * h) * tail])
             return x
 
@@ -141,7 +146,7 @@ class Rodas4(dfx.AbstractAdaptiveSolver):
 
             def f_i(z, i=i):
                 t, z = (z[0], z[1:]) if i == 0 else (t0[0], z)
-                return self.block_field(t, (*parts[:i], z, *parts[i + 1:]), args)
+                return self.block_field(t, (*parts[:i], z, *parts[i + 1 :]), args)
 
             z0 = jnp.concatenate([t0, parts[0]]) if i == 0 else parts[i]
             value, lin = jax.linearize(f_i, z0)

@@ -6,12 +6,12 @@ import dataclasses
 import functools
 
 import diffrax as dfx
-from diffrax._solver.runge_kutta import CalculateJacobian  # pinned diffrax range
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 import optimistix as optx
+from diffrax._solver.runge_kutta import CalculateJacobian  # pinned diffrax range
 from jax.flatten_util import ravel_pytree
 from jaxtyping import Array, Float, Int
 
@@ -98,7 +98,8 @@ def _finite_root(y, result):
     rejected step finite; successful roots pass through unchanged (bit for bit).
     """
     ok = (result == optx.RESULTS.successful) & jnp.all(
-        jnp.stack([jnp.all(jnp.isfinite(x)) for x in jax.tree.leaves(y)]))
+        jnp.stack([jnp.all(jnp.isfinite(x)) for x in jax.tree.leaves(y)])
+    )
     return jax.tree.map(lambda x: jnp.where(ok, x, jnp.zeros_like(x)), y)
 
 
@@ -127,12 +128,14 @@ def _jitted_step(cls: type) -> type:
 @functools.cache
 def _per_stage(cls: type) -> type:
     """`cls` computing the root finder's Jacobian at every stage (diffrax: once a step)."""
-    return type(f"{cls.__name__}PerStage", (cls,),
-                {"calculate_jacobian": CalculateJacobian.every_stage})
+    return type(
+        f"{cls.__name__}PerStage", (cls,), {"calculate_jacobian": CalculateJacobian.every_stage}
+    )
 
 
-def _solver(options: Options, batching: str = "vmap", blocks: tuple[int, ...] = (),
-            block_field=None):
+def _solver(
+    options: Options, batching: str = "vmap", blocks: tuple[int, ...] = (), block_field=None
+):
     """The diffrax solver; implicit ones get the root finder `options.root_finder`:
 
     - "newton": full Newton, Jacobian at every iteration. Robust: with the Jacobian
@@ -152,8 +155,7 @@ def _solver(options: Options, batching: str = "vmap", blocks: tuple[int, ...] = 
             f"solver.name: unknown solver {options.solver!r}; expected one of {sorted(SOLVERS)}"
         ) from None
     if cls is Rodas4:
-        return _jitted_step(Rodas4)(batching=batching, blocks=blocks,
-                                    block_field=block_field)
+        return _jitted_step(Rodas4)(batching=batching, blocks=blocks, block_field=block_field)
     if not issubclass(cls, dfx.AbstractImplicitSolver):
         return _jitted_step(cls)()
     tol = (options.rtol, options.atol, optx.rms_norm)
@@ -165,7 +167,9 @@ def _solver(options: Options, batching: str = "vmap", blocks: tuple[int, ...] = 
         return _jitted_step(_per_stage(cls))(root_finder=chord)
     if options.root_finder == "chord-step":
         return _jitted_step(cls)(root_finder=chord)
-    raise ValueError(f"solver.root_finder: unknown {options.root_finder!r}; expected {ROOT_FINDERS}")
+    raise ValueError(
+        f"solver.root_finder: unknown {options.root_finder!r}; expected {ROOT_FINDERS}"
+    )
 
 
 def resolved(options: Options, differentiated: bool) -> Options:
@@ -234,7 +238,7 @@ def solve(
         atol=options.atol,
         pcoeff=options.pcoeff,
         icoeff=options.icoeff,
-        norm=lambda err: optx.rms_norm(err[:blocks[-1]]),  # the ledger does not steer h
+        norm=lambda err: optx.rms_norm(err[: blocks[-1]]),  # the ledger does not steer h
     )
     if params.path.kind == "circumduction":  # v_d jumps at t_start (eq. 27)
         controller = dfx.ClipStepSizeController(controller, jump_ts=params.path.t_start[None])
@@ -374,8 +378,13 @@ def compiled_solve(config: Config, timings: dict | None = None):
     like `config.params`, through the cache (`timings`: see `jaxphal.cache.compiled`)."""
     from . import cache
 
-    return cache.compiled("solve", _solve_for(config.options), (config.params,),
-                           static=config.options, timings=timings)
+    return cache.compiled(
+        "solve",
+        _solve_for(config.options),
+        (config.params,),
+        static=config.options,
+        timings=timings,
+    )
 
 
 @functools.cache

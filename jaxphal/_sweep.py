@@ -19,14 +19,12 @@ import functools
 import hashlib
 import json
 import math
-import re
 import resource
 import time
 from collections.abc import Mapping
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
-import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -34,10 +32,9 @@ from jax.sharding import SingleDeviceSharding
 
 from . import _metrics
 from ._config import ConfigError, get_param, set_param, to_dict
-from .files import csv_text
-from ._params import Config, Params
+from ._params import Config
 from ._solve import solve, status_name
-
+from .files import csv_text
 
 
 # ------------------------------------------------------------------ grid specs
@@ -111,8 +108,7 @@ def _kernel(options, names, keep: bool, batching: str):
     def one(params, values):
         for name, value in zip(names, values):
             params = set_param(params, name, value)
-        traj = solve(params, options, throw=False,
-                     batching=batching)
+        traj = solve(params, options, throw=False, batching=batching)
         return member_metrics(traj), (traj if keep else None)
 
     return jax.jit(jax.vmap(one, in_axes=(None, 0)))
@@ -128,18 +124,21 @@ def _compiled(config: Config, names: tuple, keep: bool, devices: tuple, per_devi
     from . import cache
 
     local = [d for d in devices if d.process_index == jax.process_index()]
-    batching = ("vmap" if devices[0].platform != "cpu" else
-                "cpu-memberwise" if len(local) > 1 else "cpu")
+    batching = (
+        "vmap" if devices[0].platform != "cpu" else "cpu-memberwise" if len(local) > 1 else "cpu"
+    )
     kernel = _kernel(config.options, names, keep, batching)
     t0 = time.perf_counter()
     exes = {}
     for d in local:
         on = SingleDeviceSharding(d)
         spec = jax.tree_util.tree_map(
-            lambda x, on=on: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=on), config.params)
+            lambda x, on=on: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=on), config.params
+        )
         block = jax.ShapeDtypeStruct((per_device, len(names)), jnp.float64, sharding=on)
-        exes[d] = cache.compiled("sweep", kernel, (spec, block),
-                                  static=(config.options, names, keep, batching))
+        exes[d] = cache.compiled(
+            "sweep", kernel, (spec, block), static=(config.options, names, keep, batching)
+        )
     return exes, time.perf_counter() - t0
 
 
@@ -149,7 +148,7 @@ def _run_chunk(exes: dict, params: dict, block: np.ndarray, devices: list, per_d
     returns all rows as NumPy, gathered across processes when there are several."""
 
     def run(i, d):
-        rows = jax.device_put(block[i * per_device:(i + 1) * per_device], d)
+        rows = jax.device_put(block[i * per_device : (i + 1) * per_device], d)
         return jax.tree_util.tree_map(np.asarray, exes[d](params[d], rows))
 
     jobs = [(i, d) for i, d in enumerate(devices) if d in exes]
@@ -176,8 +175,12 @@ class SweepResult:
 
 def _fingerprint(config: Config, grid: dict[str, np.ndarray], zipped: bool, size: int) -> str:
     blob = json.dumps(
-        {"config": to_dict(config), "grid": {k: v.tolist() for k, v in grid.items()},
-         "zip": zipped, "members_per_call": size},
+        {
+            "config": to_dict(config),
+            "grid": {k: v.tolist() for k, v in grid.items()},
+            "zip": zipped,
+            "members_per_call": size,
+        },
         sort_keys=True,
     )
     return hashlib.sha256(blob.encode()).hexdigest()[:16]
@@ -212,8 +215,10 @@ def sweep(
     for name in names:  # a ConfigError naming the parameter, before anything compiles
         shape = jnp.shape(get_param(config.params, name))
         if shape:
-            raise ConfigError(f"--grid {name}: {name} has shape {shape}; sweep one entry, "
-                              f"e.g. {name}[{','.join('0' * len(shape))}]")
+            raise ConfigError(
+                f"--grid {name}: {name} has shape {shape}; sweep one entry, "
+                f"e.g. {name}[{','.join('0' * len(shape))}]"
+            )
     values = members(grid, zipped)
     n = len(next(iter(values.values())))
     devices = list(jax.devices()) if devices is None else list(devices)
@@ -227,8 +232,11 @@ def sweep(
         raise ConfigError("--resume: trajectories are not kept on disk; resume without them")
     # The metrics need no energy ledger; dropping it shrinks every solve by 14 states.
     config = dataclasses.replace(
-        config, options=dataclasses.replace(config.options,
-                                            energy=keep_trajectories and config.options.energy))
+        config,
+        options=dataclasses.replace(
+            config.options, energy=keep_trajectories and config.options.energy
+        ),
+    )
     writer = out is not None and jax.process_index() == 0
     matrix = np.stack([values[p] for p in grid], axis=1)  # (n, n_paths)
     n_chunks = math.ceil(n / size)
@@ -241,19 +249,30 @@ def sweep(
         if resume and manifest.exists():
             old = json.loads(manifest.read_text())
             if old.get("fingerprint") != fp:
-                raise ConfigError(f"--resume: {out} holds a different sweep (config, grid, "
-                                  "--chunk or device count changed)")
+                raise ConfigError(
+                    f"--resume: {out} holds a different sweep (config, grid, "
+                    "--chunk or device count changed)"
+                )
         elif resume and chunk_dir.exists() and any(chunk_dir.iterdir()):
             raise ConfigError(f"--resume: {out}/sweep.json is missing; cannot match the chunks")
         elif not resume and chunk_dir.exists() and any(chunk_dir.iterdir()):
-            raise ConfigError(f"--out {out}: holds an earlier sweep; pass --resume or use a new directory")
+            raise ConfigError(
+                f"--out {out}: holds an earlier sweep; pass --resume or use a new directory"
+            )
         if writer:
             chunk_dir.mkdir(parents=True, exist_ok=True)
-            write_json(manifest, {"fingerprint": fp, "members": n, "zip": zipped,
-                                  "chunk_per_device": per_device, "devices": n_dev,
-                                  "grid": {k: v.tolist() for k, v in grid.items()}})
-    exes, compile_s = _compiled(config, names, keep_trajectories, tuple(devices),
-                                per_device)
+            write_json(
+                manifest,
+                {
+                    "fingerprint": fp,
+                    "members": n,
+                    "zip": zipped,
+                    "chunk_per_device": per_device,
+                    "devices": n_dev,
+                    "grid": {k: v.tolist() for k, v in grid.items()},
+                },
+            )
+    exes, compile_s = _compiled(config, names, keep_trajectories, tuple(devices), per_device)
     params = {d: jax.device_put(config.params, d) for d in exes}
     rows: list[dict] = [None] * n_chunks
     trajs = [None] * n_chunks
@@ -299,7 +318,9 @@ def sweep(
     trajectories = None
     if keep_trajectories:
         kept = [t for t in trajs if t is not None]
-        trajectories = jax.tree_util.tree_map(lambda *xs: np.concatenate(xs), *kept) if kept else None
+        trajectories = (
+            jax.tree_util.tree_map(lambda *xs: np.concatenate(xs), *kept) if kept else None
+        )
     return SweepResult(table, trajectories, summary)
 
 

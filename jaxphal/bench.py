@@ -36,8 +36,10 @@ from .files import versions
 def _reference_module():
     path = Path(__file__).resolve().parent.parent / "tests" / "reference.py"
     if not path.exists():
-        raise ConfigError(f"{path}: the SciPy reference is part of a source checkout; "
-                          "run bench there or pass --skip-reference")
+        raise ConfigError(
+            f"{path}: the SciPy reference is part of a source checkout; "
+            "run bench there or pass --skip-reference"
+        )
     spec = importlib.util.spec_from_file_location("jaxphal_reference", path)
     mod = importlib.util.module_from_spec(spec)
     sys.modules[spec.name] = mod  # dataclasses look their module up here
@@ -68,9 +70,13 @@ def reference_times(config_path, options, repeats: int) -> dict[str, float]:
 
     ref = _reference_module()
     params = ref.load(case_path(config_path))
-    return {method: best_of(lambda m=method: ref.simulate(params, rtol=options.rtol,
-                                                           atol=options.atol, method=m), repeats)
-            for method in ("LSODA", "Radau")}
+    return {
+        method: best_of(
+            lambda m=method: ref.simulate(params, rtol=options.rtol, atol=options.atol, method=m),
+            repeats,
+        )
+        for method in ("LSODA", "Radau")
+    }
 
 
 def bench_startup(args) -> dict:
@@ -90,21 +96,43 @@ def bench_startup(args) -> dict:
         for run in ("first run", "repeat run"):
             out = os.path.join(tmp, "out")
             t0 = time.perf_counter()
-            done = subprocess.run([sys.executable, "-m", "jaxphal", "simulate", args.config,
-                                   "--out", out, "-q"], env=env, capture_output=True, text=True)
+            done = subprocess.run(
+                [sys.executable, "-m", "jaxphal", "simulate", args.config, "--out", out, "-q"],
+                env=env,
+                capture_output=True,
+                text=True,
+            )
             wall = time.perf_counter() - t0
             if done.returncode:
                 raise ConfigError(f"bench startup: jaxphal simulate failed: {done.stderr.strip()}")
             with open(os.path.join(out, "summary.json")) as f:
                 timings = json.load(f)["timings"]
-            phases = {k: timings[k] for k in ("import", "trace", "compile", "load", "solve",
-                                               "figures", "gif") if k in timings}
-            rows[run] = {"wall_s": wall, "cache": timings["source"], **phases,
-                         "python, other": wall - sum(phases.values())}
-    print(f"\n== startup: jaxphal simulate {args.config} (figures and GIF), fresh process, "
-          "empty cache then warm [s]")
-    names = ["wall_s", "python, other", "import", "trace", "compile", "load", "solve", "figures",
-             "gif"]
+            phases = {
+                k: timings[k]
+                for k in ("import", "trace", "compile", "load", "solve", "figures", "gif")
+                if k in timings
+            }
+            rows[run] = {
+                "wall_s": wall,
+                "cache": timings["source"],
+                **phases,
+                "python, other": wall - sum(phases.values()),
+            }
+    print(
+        f"\n== startup: jaxphal simulate {args.config} (figures and GIF), fresh process, "
+        "empty cache then warm [s]"
+    )
+    names = [
+        "wall_s",
+        "python, other",
+        "import",
+        "trace",
+        "compile",
+        "load",
+        "solve",
+        "figures",
+        "gif",
+    ]
     print(f"{'':12s}" + "".join(f"{n.removesuffix('_s'):>14s}" for n in names) + f"{'cache':>10s}")
     for run, r in rows.items():
         cells = "".join(f"{r[n]:14.2f}" if n in r else f"{'-':>14s}" for n in names)
@@ -129,27 +157,34 @@ def bench_simulate(args) -> dict:
             traj = compiled(cfg.params)
             calls[label] = lambda c=compiled: c(cfg.params)
             rows[label] = {
-                "compile_s": compile_s, "steps": int(traj.stats.num_steps),
+                "compile_s": compile_s,
+                "steps": int(traj.stats.num_steps),
                 "accepted": int(traj.stats.num_accepted),
                 "rejected": int(traj.stats.num_rejected),
             }
     for label, warm in best_of_each(calls, args.repeats).items():
         rows[label]["warm_s"] = warm
     if not args.skip_reference:
-        for method, warm in reference_times(args.config, cfg.options,
-                                            max(1, args.repeats // 2)).items():
+        for method, warm in reference_times(
+            args.config, cfg.options, max(1, args.repeats // 2)
+        ).items():
             rows[f"SciPy reference ({method})"] = {"warm_s": warm}
     base = rows["jaxphal rodas4 (dynamics only)"]["warm_s"]
-    print(f"\n== simulate: {args.config}, t_end = {cfg.options.t_end:g} s, "
-          f"rtol = {cfg.options.rtol:g}, atol = {cfg.options.atol:g}, best of {args.repeats}")
-    print(f"{'':38s} {'warm [s]':>10s} {'compile [s]':>12s} {'steps (acc/rej)':>16s} "
-          f"{'x rodas4':>9s}")
+    print(
+        f"\n== simulate: {args.config}, t_end = {cfg.options.t_end:g} s, "
+        f"rtol = {cfg.options.rtol:g}, atol = {cfg.options.atol:g}, best of {args.repeats}"
+    )
+    print(
+        f"{'':38s} {'warm [s]':>10s} {'compile [s]':>12s} {'steps (acc/rej)':>16s} {'x rodas4':>9s}"
+    )
     for label, r in rows.items():
         steps = f"{r['steps']} ({r['accepted']}/{r['rejected']})" if "steps" in r else "-"
         comp = f"{r['compile_s']:.1f}" if "compile_s" in r else "-"
         r["ratio_vs_jaxphal"] = r["warm_s"] / base
-        print(f"{label:38s} {r['warm_s']:10.3f} {comp:>12s} {steps:>16s} "
-              f"{r['ratio_vs_jaxphal']:8.1f}x")
+        print(
+            f"{label:38s} {r['warm_s']:10.3f} {comp:>12s} {steps:>16s} "
+            f"{r['ratio_vs_jaxphal']:8.1f}x"
+        )
     return rows
 
 
@@ -175,7 +210,9 @@ def bench_grad(args) -> dict:
     solver = resolved(cfg.options, differentiated=True).solver
     fns = {
         f"loss (forward solve, {solver})": jax.jit(lambda th: loss(th, "reverse")),
-        f"loss ({resolved(cfg.options, False).solver}, as simulate)": jax.jit(lambda th: loss(th, None)),
+        f"loss ({resolved(cfg.options, False).solver}, as simulate)": jax.jit(
+            lambda th: loss(th, None)
+        ),
         "forward-mode gradient (jacfwd)": jax.jit(jax.jacfwd(lambda th: loss(th, "forward"))),
         "reverse-mode gradient (grad)": jax.jit(jax.grad(lambda th: loss(th, "reverse"))),
     }
@@ -187,19 +224,24 @@ def bench_grad(args) -> dict:
         compiled[label] = lowered.compile()
         t2 = time.perf_counter()
         rows[label] = {"compile_s": t2 - t0, "jax_s": t1 - t0, "xla_compile_s": t2 - t1}
-    warm = best_of_each({label: lambda c=c: c(theta) for label, c in compiled.items()},
-                        args.repeats)
+    warm = best_of_each(
+        {label: lambda c=c: c(theta) for label, c in compiled.items()}, args.repeats
+    )
     for label, t in warm.items():
         rows[label]["warm_s"] = t
     base = rows[f"loss (forward solve, {solver})"]["warm_s"]
     print(f"\n== grad: d tracking_mse_mm2 / d (K_P, R_D), {args.config}, best of {args.repeats}")
-    print(f"{'':38s} {'warm [s]':>10s} {'compile [s]':>12s} {'(JAX + XLA)':>14s} "
-          f"{'x forward solve':>16s}")
+    print(
+        f"{'':38s} {'warm [s]':>10s} {'compile [s]':>12s} {'(JAX + XLA)':>14s} "
+        f"{'x forward solve':>16s}"
+    )
     for label, r in rows.items():
         r["ratio_vs_solve"] = r["warm_s"] / base
         split = f"{r['jax_s']:.1f} + {r['xla_compile_s']:.1f}"
-        print(f"{label:38s} {r['warm_s']:10.3f} {r['compile_s']:12.1f} {split:>14s} "
-              f"{r['ratio_vs_solve']:15.2f}x")
+        print(
+            f"{label:38s} {r['warm_s']:10.3f} {r['compile_s']:12.1f} {split:>14s} "
+            f"{r['ratio_vs_solve']:15.2f}x"
+        )
     return rows
 
 
@@ -227,24 +269,34 @@ def bench_sweep(args) -> dict:
             for n in (64, 256):
                 kps = np.geomspace(kp / 3, kp * 3, n)
                 first = sweep(cfg, {"controller.kp": kps}, devices=devices)
-                exes = _compiled(cfg, ("controller.kp",), False, devices,
-                                 first.summary["chunk_per_device"])[0]
+                exes = _compiled(
+                    cfg, ("controller.kp",), False, devices, first.summary["chunk_per_device"]
+                )[0]
                 mem = next(iter(exes.values())).memory_analysis()  # per device
                 steps = first.table["steps"]
                 label = f"sweep {solver}, {len(devices)} dev, {n} members"
                 rows[label] = {
-                    "devices": len(devices), "compile_s": first.summary["compile_s"],
-                    "steps_min": int(steps.min()), "steps_max": int(steps.max()),
+                    "devices": len(devices),
+                    "compile_s": first.summary["compile_s"],
+                    "steps_min": int(steps.min()),
+                    "steps_max": int(steps.max()),
                     "failures": first.summary["failures"],
                     "peak_rss_mb": first.summary["peak_memory_mb"],
                     "xla_temp_mb": getattr(mem, "temp_size_in_bytes", 0) / 2**20 if mem else None,
                 }
-                timed[label] = n, lambda kps=kps, devices=devices: sweep(
-                    cfg, {"controller.kp": kps * (1 + 1e-6 * next(bump))}, devices=devices).table
+                timed[label] = (
+                    n,
+                    lambda kps=kps, devices=devices: (
+                        sweep(
+                            cfg, {"controller.kp": kps * (1 + 1e-6 * next(bump))}, devices=devices
+                        ).table
+                    ),
+                )
         loop_n = 32  # ~1-3 s a pass: shorter passes swing 2x with this VM's load
         compiled = _solve_jit.lower(cfg.params, cfg.options, False).compile()
-        params = [set_param(cfg.params, "controller.kp", k)
-                  for k in np.geomspace(kp / 3, kp * 3, loop_n)]
+        params = [
+            set_param(cfg.params, "controller.kp", k) for k in np.geomspace(kp / 3, kp * 3, loop_n)
+        ]
         jax.block_until_ready(compiled(params[0], cfg.options, False))
         label = f"Python loop, {solver} ({loop_n})"
         rows[label] = {}
@@ -255,31 +307,44 @@ def bench_sweep(args) -> dict:
     if not args.skip_reference:
         for method, t in reference_times(args.config, base.options, 1).items():
             rows[f"SciPy reference ({method})"] = {"sims_per_s": 1 / t, "warm_s": t}
-    print(f"\n== sweep: K_P over [{kp / 3:g}, {kp * 3:g}] N/m, {args.config}, "
-          f"on 1 and {len(all_devices)} {all_devices[0].platform} device(s)")
-    print(f"{'':38s} {'sims/s':>8s} {'wall [s]':>9s} {'compile [s]':>12s} {'steps':>11s} "
-          f"{'process peak RSS [MB]':>22s}")
+    print(
+        f"\n== sweep: K_P over [{kp / 3:g}, {kp * 3:g}] N/m, {args.config}, "
+        f"on 1 and {len(all_devices)} {all_devices[0].platform} device(s)"
+    )
+    print(
+        f"{'':38s} {'sims/s':>8s} {'wall [s]':>9s} {'compile [s]':>12s} {'steps':>11s} "
+        f"{'process peak RSS [MB]':>22s}"
+    )
     for label, r in rows.items():
         steps = f"{r['steps_min']}-{r['steps_max']}" if "steps_min" in r else "-"
         comp = f"{r['compile_s']:.1f}" if "compile_s" in r else "-"
         rss = f"{r['peak_rss_mb']:.0f}" if "peak_rss_mb" in r else "-"
-        print(f"{label:38s} {r['sims_per_s']:8.2f} {r['warm_s']:9.2f} {comp:>12s} {steps:>11s} "
-              f"{rss:>22s}")
+        print(
+            f"{label:38s} {r['sims_per_s']:8.2f} {r['warm_s']:9.2f} {comp:>12s} {steps:>11s} "
+            f"{rss:>22s}"
+        )
     for solver in ("kvaerno5", "rodas4"):
         for devices in device_sets:
             tag = f"sweep {solver}, {len(devices)} dev,"
             best = max(r["sims_per_s"] for k, r in rows.items() if k.startswith(tag))
             for label, r in rows.items():
                 if not label.startswith("sweep"):
-                    r.setdefault("sweep_speedup", {})[f"{solver}, {len(devices)} dev"] = \
+                    r.setdefault("sweep_speedup", {})[f"{solver}, {len(devices)} dev"] = (
                         best / r["sims_per_s"]
-                    print(f"best {solver} sweep on {len(devices)} device(s) vs {label}: "
-                          f"{best / r['sims_per_s']:.1f}x")
+                    )
+                    print(
+                        f"best {solver} sweep on {len(devices)} device(s) vs {label}: "
+                        f"{best / r['sims_per_s']:.1f}x"
+                    )
     return rows
 
 
-SECTIONS = {"startup": bench_startup, "simulate": bench_simulate, "grad": bench_grad,
-            "sweep": bench_sweep}
+SECTIONS = {
+    "startup": bench_startup,
+    "simulate": bench_simulate,
+    "grad": bench_grad,
+    "sweep": bench_sweep,
+}
 
 
 def main(args, sections=SECTIONS) -> int:
@@ -296,4 +361,3 @@ def main(args, sections=SECTIONS) -> int:
 
         write_json(args.json, report)
     return 0
-

@@ -103,14 +103,20 @@ def _environment() -> str:
         except metadata.PackageNotFoundError:
             versions.append(f"{pkg}=none")
     device = jax.devices()[0]
-    return "|".join([
-        f"format={_FORMAT}", f"jaxphal={jaxphal.__version__}:{_source_hash()}", *versions,
-        f"backend={device.platform}:{device.client.platform_version}",
-        f"device={device.device_kind}:{len(jax.devices())}", f"machine={platform.machine()}",
-        f"cpu={_cpu_flags()}", f"x64={jax.config.jax_enable_x64}",
-        f"xla_flags={os.environ.get('XLA_FLAGS', '')}",
-        f"eqx_on_error={os.environ.get('EQX_ON_ERROR', 'raise')}",
-    ])
+    return "|".join(
+        [
+            f"format={_FORMAT}",
+            f"jaxphal={jaxphal.__version__}:{_source_hash()}",
+            *versions,
+            f"backend={device.platform}:{device.client.platform_version}",
+            f"device={device.device_kind}:{len(jax.devices())}",
+            f"machine={platform.machine()}",
+            f"cpu={_cpu_flags()}",
+            f"x64={jax.config.jax_enable_x64}",
+            f"xla_flags={os.environ.get('XLA_FLAGS', '')}",
+            f"eqx_on_error={os.environ.get('EQX_ON_ERROR', 'raise')}",
+        ]
+    )
 
 
 def _signature(args) -> str:
@@ -171,8 +177,12 @@ def _prepare_lapack() -> None:
 def _devices(args) -> list:
     """The devices a program for `args` runs on: those of their shardings, else the
     default device (where `jax.jit` places uncommitted arguments)."""
-    found = {d for x in jax.tree_util.tree_leaves(args)
-             if getattr(x, "sharding", None) is not None for d in x.sharding.device_set}
+    found = {
+        d
+        for x in jax.tree_util.tree_leaves(args)
+        if getattr(x, "sharding", None) is not None
+        for d in x.sharding.device_set
+    }
     return sorted(found, key=lambda d: d.id) if found else [jax.devices()[0]]
 
 
@@ -185,8 +195,12 @@ def _load(path: Path, devices: list):
         with open(path, "rb") as f:
             entry = pickle.load(f)
         exe = serialize_executable.deserialize_and_load(
-            entry["serialized"], entry["in_tree"], entry["out_tree"],
-            backend=devices[0].client, execution_devices=devices)
+            entry["serialized"],
+            entry["in_tree"],
+            entry["out_tree"],
+            backend=devices[0].client,
+            execution_devices=devices,
+        )
         os.utime(path)  # recently used: pruned last
         return exe
     except Exception:  # noqa: BLE001  (corrupt, truncated or foreign: compile again)

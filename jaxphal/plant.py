@@ -37,8 +37,19 @@ from ._params import Params
 from ._rosenbrock import ros2
 
 __all__ = [
-    "Body", "Muscles", "Plant", "Readout", "VirtualPhalange", "advance", "advance_virtual",
-    "rates", "readout", "rest", "rest_virtual", "virtual_rates", "virtual_tendons",
+    "Body",
+    "Muscles",
+    "Plant",
+    "Readout",
+    "VirtualPhalange",
+    "advance",
+    "advance_virtual",
+    "rates",
+    "readout",
+    "rest",
+    "rest_virtual",
+    "virtual_rates",
+    "virtual_tendons",
 ]
 
 
@@ -66,18 +77,25 @@ def rates(y: Plant, f_cf, params: Params) -> Plant:
 def advance(y: Plant, f_cf, params: Params, dt, n_sub: int) -> Plant:
     """The plant after `dt` [s] with `f_cf` [N] held: `n_sub` ROS2 substeps, the SE
     extensions treated as the tension-only kinks they are (see `ros2`)."""
-    return _advance(y, lambda t, x: rates(x, f_cf, params), 0.0, dt, n_sub,
-                    lambda x: x.real, lambda x: x.mtu.q_se)
+    return _advance(
+        y,
+        lambda t, x: rates(x, f_cf, params),
+        0.0,
+        dt,
+        n_sub,
+        lambda x: x.real,
+        lambda x: x.mtu.q_se,
+    )
 
 
 class Readout(eqx.Module):
     """What sensors see of the plant (SI units, {0} frame)."""
 
     rot: Float[Array, "3 3"]  # R, body to {0}
-    omega: Float[Array, "3"]  # angular velocity [rad/s]
-    tip: Float[Array, "3"]  # tip position O12 [m]
-    tip_vel: Float[Array, "3"]  # [m/s]
-    base: Float[Array, "3"]  # base point O11 [m]
+    omega: Float[Array, 3]  # angular velocity [rad/s]
+    tip: Float[Array, 3]  # tip position O12 [m]
+    tip_vel: Float[Array, 3]  # [m/s]
+    base: Float[Array, 3]  # base point O11 [m]
     insertion: Float[Array, "n 3"]  # P_i [m]
     length: Float[Array, " n"]  # tendon lengths |H_i - P_i| [m]
     length_rate: Float[Array, " n"]  # d length / dt [m/s]
@@ -98,7 +116,7 @@ class VirtualPhalange(eqx.Module):
     """The emulated CNS's virtual phalange and its drive spring (docs/model.md Sec. 4)."""
 
     virtual: Body
-    q_d: Float[Array, "3"]  # drive spring displacement [m]
+    q_d: Float[Array, 3]  # drive spring displacement [m]
 
 
 def rest_virtual(params: Params) -> VirtualPhalange:
@@ -113,12 +131,14 @@ def virtual_rates(y: VirtualPhalange, v_cmd, params: Params) -> VirtualPhalange:
     return VirtualPhalange(v.d_body, v.qd_dot)
 
 
-def advance_virtual(y: VirtualPhalange, v_cmd: Callable, t0, params: Params, dt,
-                    n_sub: int) -> VirtualPhalange:
+def advance_virtual(
+    y: VirtualPhalange, v_cmd: Callable, t0, params: Params, dt, n_sub: int
+) -> VirtualPhalange:
     """The virtual phalange after `dt` [s] from time `t0` [s], its tip driven at the
     velocity `v_cmd(t)` [m/s]: `n_sub` ROS2 substeps."""
-    return _advance(y, lambda t, x: virtual_rates(x, v_cmd(t), params), t0, dt, n_sub,
-                    lambda x: x.virtual)
+    return _advance(
+        y, lambda t, x: virtual_rates(x, v_cmd(t), params), t0, dt, n_sub, lambda x: x.virtual
+    )
 
 
 def virtual_tendons(y: VirtualPhalange, params: Params):
@@ -134,8 +154,9 @@ def _advance(y, field, t0, dt, n_sub, body, kinked=None):
     R (3 I - R^T R) / 2 (a fixed-step scheme drifts off R^T R = I)."""
     flat, unravel = ravel_pytree(y)
     kinks = () if kinked is None else _indices(y, kinked)
-    y = unravel(ros2(lambda t, z: ravel_pytree(field(t, unravel(z)))[0], t0, flat, dt, n_sub,
-                     kinks))
+    y = unravel(
+        ros2(lambda t, z: ravel_pytree(field(t, unravel(z)))[0], t0, flat, dt, n_sub, kinks)
+    )
     rot = body(y).rot
     return eqx.tree_at(lambda x: body(x).rot, y, 0.5 * rot @ (3.0 * jnp.eye(3) - rot.T @ rot))
 

@@ -60,21 +60,47 @@ class RefParams:
 
 def params_from_dict(cfg: dict) -> RefParams:
     ph, jt, dr, ct, mu, tr, sim = (
-        cfg["phalange"], cfg["joint"], cfg["drive"], cfg["controller"], cfg["mtu"],
-        cfg["trajectory"], cfg["sim"],
+        cfg["phalange"],
+        cfg["joint"],
+        cfg["drive"],
+        cfg["controller"],
+        cfg["mtu"],
+        cfg["trajectory"],
+        cfg["sim"],
     )
     arr = lambda v: np.array(v, dtype=float)  # noqa: E731
     return RefParams(
-        l=ph["length"], r=ph["radius"], m=ph["mass"],
-        kt=arr(jt["kt"]), rt=arr(jt["rt"]), kr=arr(jt["kr"]), rr=arr(jt["rr"]),
-        kd=dr["kd"], rdrive=dr["rd"],
-        kp=ct["kp"], rdc=ct["rd"], fpt=ct["pretension"],
-        kse=mu["kse"], rde=mu["rde"], a=mu["pe_a"], b=mu["pe_b"], L0=mu["rest_length"],
-        dm=mu["free_mass"], P=arr(mu["insertions"]), H=arr(mu["origins"]),
-        kind=tr["kind"], amp=tr.get("amplitude", 0.0), t0=tr["t_start"],
-        rise=tr.get("rise", 1.0), dwell=tr.get("dwell", 0.0), fall=tr.get("fall", 1.0),
-        rc=tr.get("radius", 0.0), rpm=tr.get("rpm", 0.0),
-        t_end=sim["t_end"], save_dt=sim["save_dt"], g=arr(sim.get("gravity", [0, 0, 0])),
+        l=ph["length"],
+        r=ph["radius"],
+        m=ph["mass"],
+        kt=arr(jt["kt"]),
+        rt=arr(jt["rt"]),
+        kr=arr(jt["kr"]),
+        rr=arr(jt["rr"]),
+        kd=dr["kd"],
+        rdrive=dr["rd"],
+        kp=ct["kp"],
+        rdc=ct["rd"],
+        fpt=ct["pretension"],
+        kse=mu["kse"],
+        rde=mu["rde"],
+        a=mu["pe_a"],
+        b=mu["pe_b"],
+        L0=mu["rest_length"],
+        dm=mu["free_mass"],
+        P=arr(mu["insertions"]),
+        H=arr(mu["origins"]),
+        kind=tr["kind"],
+        amp=tr.get("amplitude", 0.0),
+        t0=tr["t_start"],
+        rise=tr.get("rise", 1.0),
+        dwell=tr.get("dwell", 0.0),
+        fall=tr.get("fall", 1.0),
+        rc=tr.get("radius", 0.0),
+        rpm=tr.get("rpm", 0.0),
+        t_end=sim["t_end"],
+        save_dt=sim["save_dt"],
+        g=arr(sim.get("gravity", [0, 0, 0])),
     )
 
 
@@ -120,11 +146,13 @@ def desired(t: float, P: RefParams):
 # ---------------------------------------------------------------- dynamics
 def _cross(a, b):
     """Cross product along axis 0 of (3, ...) arrays."""
-    return np.stack([
-        a[1] * b[2] - a[2] * b[1],
-        a[2] * b[0] - a[0] * b[2],
-        a[0] * b[1] - a[1] * b[0],
-    ])
+    return np.stack(
+        [
+            a[1] * b[2] - a[2] * b[1],
+            a[2] * b[0] - a[0] * b[2],
+            a[0] * b[1] - a[1] * b[0],
+        ]
+    )
 
 
 class Model:
@@ -140,16 +168,16 @@ class Model:
     def y0(self):
         y = np.zeros(self.size)
         for off in (0, 21):
-            y[off + 6:off + 15] = np.eye(3).ravel()
-            y[off + 15:off + 18] = self.c
+            y[off + 6 : off + 15] = np.eye(3).ravel()
+            y[off + 15 : off + 18] = self.c
         return y
 
     def _body(self, y, off):
-        p = y[off:off + 3]
-        h = y[off + 3:off + 6]
-        R = y[off + 6:off + 15].reshape((3, 3) + y.shape[1:])
-        rc = y[off + 15:off + 18]
-        th = y[off + 18:off + 21]
+        p = y[off : off + 3]
+        h = y[off + 3 : off + 6]
+        R = y[off + 6 : off + 15].reshape((3, 3) + y.shape[1:])
+        rc = y[off + 15 : off + 18]
+        th = y[off + 18 : off + 21]
         wb = np.einsum("ji...,j...->i...", R, h) * self.Iinv.reshape((3,) + (1,) * (y.ndim - 1))
         w = np.einsum("ij...,j...->i...", R, wb)
         v = p / self.P.m
@@ -190,7 +218,7 @@ class Model:
         # real body
         pr, hr, Rr, rcr, thr, wr, wbr, vr = self._body(y, 21)
         o = 45
-        qse, qpe, pdm, eps = (y[o + k * n:o + (k + 1) * n] for k in range(4))
+        qse, qpe, pdm, eps = (y[o + k * n : o + (k + 1) * n] for k in range(4))
         Fsum = np.zeros_like(pr)
         Msum = np.zeros_like(pr)
         for i in range(n):
@@ -230,13 +258,13 @@ class Model:
         o = 45
         out = {"t": ts, "virtual_com": Y[15:18].T, "real_com": Y[36:39].T}
         for name, off in (("virtual", 0), ("real", 21)):
-            R = Y[off + 6:off + 15].reshape(3, 3, -1)
+            R = Y[off + 6 : off + 15].reshape(3, 3, -1)
             arm = np.einsum("ijk,j->ik", R, np.array([0.0, P.l / 2, 0.0]))
-            out[f"{name}_tip"] = (Y[off + 15:off + 18] + arm).T
+            out[f"{name}_tip"] = (Y[off + 15 : off + 18] + arm).T
             out[f"{name}_rot"] = np.moveaxis(R, -1, 0)
-        out["q_se"] = Y[o:o + n].T
-        out["q_pe"] = Y[o + n:o + 2 * n].T
-        out["eps"] = Y[o + 3 * n:o + 4 * n].T
+        out["q_se"] = Y[o : o + n].T
+        out["q_pe"] = Y[o + n : o + 2 * n].T
+        out["eps"] = Y[o + 3 * n : o + 4 * n].T
         out["f_se"] = P.kse * np.maximum(out["q_se"], 0.0)
         out["f_pe"] = P.a * (np.exp(P.b * out["q_pe"] / P.L0) - 1.0)
         return out
@@ -258,7 +286,13 @@ def simulate(P: RefParams, rtol=1e-9, atol=1e-12, method="Radau"):
         last = b == P.t_end
         t_eval = ts[(ts >= a) & (ts <= b)] if last else np.append(ts[(ts >= a) & (ts < b)], b)
         sol = solve_ivp(
-            model.rhs, (a, b), y, method=method, t_eval=t_eval, rtol=rtol, atol=atol,
+            model.rhs,
+            (a, b),
+            y,
+            method=method,
+            t_eval=t_eval,
+            rtol=rtol,
+            atol=atol,
             vectorized=True,
         )
         if not sol.success:

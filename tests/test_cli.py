@@ -71,8 +71,18 @@ def test_bad_value_gets_one_line_error(capsys, tmp_path, override, key):
 def test_origin_at_insertion_is_rejected(capsys, tmp_path):
     ins = "[[0.001, 0.0, 0.001], [0.0, 0.01, 0.005]]"
     org = "[[0.001, 0.0, 0.001], [0.0, 0.0, 0.02]]"
-    code, err = _run(capsys, "simulate", FLEX, "--set", f"mtu.insertions={ins}",
-                     "--set", f"mtu.origins={org}", "--out", str(tmp_path / "o"), "-q")
+    code, err = _run(
+        capsys,
+        "simulate",
+        FLEX,
+        "--set",
+        f"mtu.insertions={ins}",
+        "--set",
+        f"mtu.origins={org}",
+        "--out",
+        str(tmp_path / "o"),
+        "-q",
+    )
     assert code == 2
     _one_line_error(err, "mtu.origins[0]")
 
@@ -102,7 +112,9 @@ def test_missing_config_file(capsys, tmp_path):
 
 def test_failed_solve_leaves_no_output(capsys, tmp_path):
     out = tmp_path / "out"
-    code, err = _run(capsys, "simulate", FLEX, "--set", "solver.max_steps=20", "--out", str(out), "-q")
+    code, err = _run(
+        capsys, "simulate", FLEX, "--set", "solver.max_steps=20", "--out", str(out), "-q"
+    )
     assert code == 1
     _one_line_error(err, "maximum number of solver steps")
     assert not out.exists() and list(tmp_path.iterdir()) == []
@@ -131,13 +143,30 @@ def test_simulate_writes_documented_outputs(tmp_path):
     assert data.shape[0] == 201 and np.allclose(data[:, 0], np.linspace(0, 20, 201))
     assert np.isfinite(data).all()
     summary = json.loads((out / "summary.json").read_text())
-    for key in ("tracking_rms_mm", "tip_rms_mm", "f_se_peak_n", "f_se_min_n", "solver",
-                "compile_s", "run_s", "versions", "energy_residual_relative"):
+    for key in (
+        "tracking_rms_mm",
+        "tip_rms_mm",
+        "f_se_peak_n",
+        "f_se_min_n",
+        "solver",
+        "compile_s",
+        "run_s",
+        "versions",
+        "energy_residual_relative",
+    ):
         assert key in summary
-    assert summary["solver"]["steps"] == summary["solver"]["accepted"] + summary["solver"]["rejected"]
+    assert (
+        summary["solver"]["steps"] == summary["solver"]["accepted"] + summary["solver"]["rejected"]
+    )
     figures = {p.name for p in (out / "figures").iterdir()}
-    assert {"desired_angle.png", "postures.png", "com.png", "mtc_se.png", "pe.png",
-            "animation.gif"} <= figures
+    assert {
+        "desired_angle.png",
+        "postures.png",
+        "com.png",
+        "mtc_se.png",
+        "pe.png",
+        "animation.gif",
+    } <= figures
     assert not [p for p in tmp_path.rglob("*") if p.name.endswith(".tmp")]
 
 
@@ -145,17 +174,23 @@ def test_help_and_no_traceback_in_a_real_process(tmp_path):
     for argv in (["--help"], ["simulate", "--help"], ["bench", "--help"]):
         r = subprocess.run([sys.executable, "-m", "jaxphal", *argv], capture_output=True, text=True)
         assert r.returncode == 0 and "usage: jaxphal" in r.stdout
-    r = subprocess.run([sys.executable, "-m", "jaxphal", "simulate", FLEX, "--set", "mtu.kse=0"],
-                       capture_output=True, text=True)
+    r = subprocess.run(
+        [sys.executable, "-m", "jaxphal", "simulate", FLEX, "--set", "mtu.kse=0"],
+        capture_output=True,
+        text=True,
+    )
     assert r.returncode == 2 and r.stderr.strip() == "jaxphal: error: mtu.kse: must be > 0, got 0.0"
 
 
-@pytest.mark.parametrize("argv, key", [
-    (["bench", "--repeats", "0"], "--repeats: must be >= 1"),
-    (["bench", "--only", "sweeep", "--cpu-devices", "0"], "--cpu-devices: must be >= 1"),
-    # 1 device: this process's JAX may have started (with one) or not (then it gets one)
-    (["bench", "--only", "sweeep", "--cpu-devices", "1"], "--only: unknown section 'sweeep'"),
-])
+@pytest.mark.parametrize(
+    "argv, key",
+    [
+        (["bench", "--repeats", "0"], "--repeats: must be >= 1"),
+        (["bench", "--only", "sweeep", "--cpu-devices", "0"], "--cpu-devices: must be >= 1"),
+        # 1 device: this process's JAX may have started (with one) or not (then it gets one)
+        (["bench", "--only", "sweeep", "--cpu-devices", "1"], "--only: unknown section 'sweeep'"),
+    ],
+)
 def test_bench_bad_options_get_one_line_errors(capsys, argv, key):
     code, err = _run(capsys, *argv)
     assert code == 2
@@ -168,7 +203,9 @@ def test_config_round_trip(tmp_path):
         (tmp_path / "c.toml").write_text(jp.dumps(cfg))
         again = jp.load_config(tmp_path / "c.toml")
         assert again.options == cfg.options
-        for a, b in zip(*(np.asarray(x) for x in (cfg.params.mtu.insertions, again.params.mtu.insertions))):
+        for a, b in zip(
+            *(np.asarray(x) for x in (cfg.params.mtu.insertions, again.params.mtu.insertions))
+        ):
             assert np.array_equal(a, b)
         assert jp.to_dict(again) == jp.to_dict(cfg)
 
@@ -197,14 +234,20 @@ def test_rerun_leaves_no_stale_files(tmp_path):
     assert not (out / "figures" / "animation.gif").exists()
     assert main([*argv, "--no-figures"]) == 0
     assert sorted(p.name for p in out.rglob("*") if p.is_file()) == [
-        "notes.txt", "summary.json", "trajectory.csv"]
+        "notes.txt",
+        "summary.json",
+        "trajectory.csv",
+    ]
 
 
-@pytest.mark.parametrize("argv, key", [
-    (["train", "--out", "x", "--eval-episodes", "-1"], "--eval-episodes: must be >= 0"),
-    (["evaluate", "--env", "PhalangeTrack", "--curve", "c.png"], "--curve: needs --checkpoint"),
-    (["simulate", FLEX, "--bogus"], "unrecognized arguments: --bogus"),
-])
+@pytest.mark.parametrize(
+    "argv, key",
+    [
+        (["train", "--out", "x", "--eval-episodes", "-1"], "--eval-episodes: must be >= 0"),
+        (["evaluate", "--env", "PhalangeTrack", "--curve", "c.png"], "--curve: needs --checkpoint"),
+        (["simulate", FLEX, "--bogus"], "unrecognized arguments: --bogus"),
+    ],
+)
 def test_train_evaluate_and_parser_errors_are_one_line(capsys, tmp_path, monkeypatch, argv, key):
     monkeypatch.chdir(tmp_path)
     try:

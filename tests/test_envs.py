@@ -82,7 +82,9 @@ def test_non_finite_action_raises(bad):
 
 def test_out_of_range_actions_are_clipped():
     env = envs.PhalangeGymEnv()
-    a_obs = [env.reset(seed=1)[0]] + [env.step(np.array([2.0, -1.0, 0.5, 7.0]))[0] for _ in range(3)]
+    a_obs = [env.reset(seed=1)[0]] + [
+        env.step(np.array([2.0, -1.0, 0.5, 7.0]))[0] for _ in range(3)
+    ]
     b_obs = [env.reset(seed=1)[0]] + [env.step(np.array([1.0, 0.0, 0.5, 1.0]))[0] for _ in range(3)]
     assert all(np.array_equal(x, y) for x, y in zip(a_obs, b_obs, strict=True))
     assert np.array_equal(a_obs[-1][42:46], [1.0, 0.0, 0.5, 1.0])  # the applied action
@@ -112,10 +114,15 @@ def test_gymnasium_matches_functional(track):
 
 def test_vector_env_matches_functional_and_autoresets(track):
     n = 3
-    venv = gym.make_vec(envs.IDS["PhalangeTrack"], num_envs=n, vectorization_mode="vector_entry_point")
+    venv = gym.make_vec(
+        envs.IDS["PhalangeTrack"], num_envs=n, vectorization_mode="vector_entry_point"
+    )
     params = track.default_params
     obs, _ = venv.reset(seed=5)
-    assert obs.shape == (n, envs.OBS_SIZE) and venv.unwrapped.metadata["autoreset_mode"].value == "SameStep"
+    assert (
+        obs.shape == (n, envs.OBS_SIZE)
+        and venv.unwrapped.metadata["autoreset_mode"].value == "SameStep"
+    )
     key, k = jax.random.split(envs.reset_key(np.random.default_rng(5)))
     f_obs, state = jax.jit(jax.vmap(track.reset, (0, None)))(jax.random.split(k, n), params)
     assert np.array_equal(obs, np.asarray(f_obs))
@@ -123,7 +130,7 @@ def test_vector_env_matches_functional_and_autoresets(track):
     short = eqx.tree_at(lambda p: p.horizon, params, jnp.asarray(0.05))
     venv = envs.PhalangeVectorEnv(n, params=short)
     venv.reset(seed=5)
-    for i in range(5):
+    for _ in range(5):
         obs, rew, term, trunc, info = venv.step(np.full((n, 4), 0.1))
     assert trunc.all() and not term.any()
     assert info["_final_obs"].all()
@@ -157,7 +164,11 @@ def test_functional_env_jit_vmap_one_trace(track):
     r1 = run(keys, jnp.array([0.05, 0.05, 0.1, 0.1]), jnp.array([0.01, 0.005, 0.01, 0.005]))
     r2 = run(keys, jnp.array([0.06, 0.05, 0.1, 0.2]), jnp.array([0.01, 0.01, 0.01, 0.01]))
     assert len(traces) == 1
-    assert r1.shape == (4, 10) and np.isfinite(np.asarray(r1)).all() and np.isfinite(np.asarray(r2)).all()
+    assert (
+        r1.shape == (4, 10)
+        and np.isfinite(np.asarray(r1)).all()
+        and np.isfinite(np.asarray(r2)).all()
+    )
     # the per-env values matter: the same key with other f_max/dt gives other rewards
     assert not np.allclose(np.asarray(r1[1]), np.asarray(r2[1]))  # dt 0.005 vs 0.01
     assert not np.allclose(np.asarray(r1[3]), np.asarray(r2[3]))  # f_max 0.1 vs 0.2
@@ -168,7 +179,9 @@ def test_divergence_terminates_with_reason(track):
     obs, s = track.reset(jax.random.PRNGKey(0), params)
     # A non-finite action makes a non-finite plant: terminated, reason reported, and the
     # returned observation and state stay finite (the last finite plant is kept).
-    obs2, s2, r, term, trunc, info = jax.jit(track.step_env)(None, s, jnp.array([jnp.nan, 0.1, 0.1, 0.1]), params)
+    obs2, s2, r, term, trunc, info = jax.jit(track.step_env)(
+        None, s, jnp.array([jnp.nan, 0.1, 0.1, 0.1]), params
+    )
     assert bool(term) and not bool(trunc)
     assert envs.REASONS[int(info["termination_reason"])] == "non_finite"
     assert np.isfinite(np.asarray(obs2)).all() and np.isfinite(float(r))
@@ -215,21 +228,37 @@ def test_pd_cns_matches_simulate():
     out in 0.7 s and back)."""
     settle_s, t0, rise, dwell, fall = 10.0, 0.3, 0.7, 0.3, 0.7
     horizon = t0 + rise + dwell + fall + 0.2
-    cfg = jp.load_config(config_path("flexion"), [
-        f"trajectory.t_start={settle_s + t0}", f"trajectory.rise={rise}", f"trajectory.dwell={dwell}",
-        f"trajectory.fall={fall}", f"sim.t_end={settle_s + horizon}", "sim.save_dt=0.01",
-        "sim.energy=false"])
+    cfg = jp.load_config(
+        config_path("flexion"),
+        [
+            f"trajectory.t_start={settle_s + t0}",
+            f"trajectory.rise={rise}",
+            f"trajectory.dwell={dwell}",
+            f"trajectory.fall={fall}",
+            f"sim.t_end={settle_s + horizon}",
+            "sim.save_dt=0.01",
+            "sim.energy=false",
+        ],
+    )
     ref = jp.simulate(cfg)
     env = envs.PhalangeTrack()
     params = env.params_for("flexion", cfg.params, dt=0.001, horizon=horizon)
     f = lambda *x: jnp.asarray(x, dtype=jnp.float64)  # noqa: E731
-    params = eqx.tree_at(lambda p: (p.ranges.amplitude, p.ranges.t_start, p.ranges.rise,
-                                    p.ranges.dwell, p.ranges.fall), params,
-                         (f(math.pi / 6, math.pi / 6), f(t0, t0), f(rise, rise), f(dwell, dwell), f(fall, fall)))
+    params = eqx.tree_at(
+        lambda p: (
+            p.ranges.amplitude,
+            p.ranges.t_start,
+            p.ranges.rise,
+            p.ranges.dwell,
+            p.ranges.fall,
+        ),
+        params,
+        (f(math.pi / 6, math.pi / 6), f(t0, t0), f(rise, rise), f(dwell, dwell), f(fall, fall)),
+    )
     res = policies.rollout(env, policies.pd_cns(), params, jax.random.PRNGKey(0), 1)
     assert not bool(res["terminated"][0])
     tip = np.asarray(res["tip"])[9::10]  # env step k ends at t = (k + 1) ms: the 10 ms grid
-    ref_tip = np.asarray(ref.real_tip)[int(settle_s / 0.01) + 1:][: len(tip)]
+    ref_tip = np.asarray(ref.real_tip)[int(settle_s / 0.01) + 1 :][: len(tip)]
     err_mm = np.abs(tip - ref_tip).max() * 1e3
     assert err_mm < PARITY_TIP_TOL_MM, f"env vs simulate: {err_mm:.3g} mm"
     # ... and both follow the desired path (the motion is 20 mm at the tip).
@@ -246,33 +275,53 @@ def test_integrator_matches_adaptive_solve(track):
     ph = params.physics
     n = 50
     t = np.arange(n) * 0.01
-    acts = 0.1 + 0.02 * np.stack([np.sin(2 * np.pi * t / p + q) for p, q in
-                                  ((1.3, 0.0), (1.7, 1.0), (0.9, 2.0), (1.1, 3.0))], axis=1)
+    acts = 0.1 + 0.02 * np.stack(
+        [
+            np.sin(2 * np.pi * t / p + q)
+            for p, q in ((1.3, 0.0), (1.7, 1.0), (0.9, 2.0), (1.1, 3.0))
+        ],
+        axis=1,
+    )
     f_cf = jnp.asarray(acts) * params.f_max
 
     def env_run(y, n_sub):
         def body(y, f):
             y = phys.advance(y, f, ph, 0.01, n_sub)
             return y, phys.readout(y, ph).tip
+
         return jax.lax.scan(body, y, f_cf)[1]
 
     solver = dfx.Kvaerno5(root_finder=optx.Newton(1e-10, 1e-12))
 
     def ref_run(y):
         def body(y, f):
-            sol = dfx.diffeqsolve(dfx.ODETerm(lambda t, x, a: phys.rates(x, a, ph)), solver,
-                                  0.0, 0.01, 1e-4, y, args=f, max_steps=4096,
-                                  stepsize_controller=dfx.PIDController(rtol=1e-9, atol=1e-12))
+            sol = dfx.diffeqsolve(
+                dfx.ODETerm(lambda t, x, a: phys.rates(x, a, ph)),
+                solver,
+                0.0,
+                0.01,
+                1e-4,
+                y,
+                args=f,
+                max_steps=4096,
+                stepsize_controller=dfx.PIDController(rtol=1e-9, atol=1e-12),
+            )
             y = jax.tree_util.tree_map(lambda x: x[-1], sol.ys)
             return y, phys.readout(y, ph).tip
+
         return jax.lax.scan(body, y, f_cf)[1]
 
     tip_ref = np.asarray(jax.jit(ref_run)(params.plant0))
-    err = {k: np.abs(np.asarray(jax.jit(env_run, static_argnums=1)(params.plant0, k)) - tip_ref).max() * 1e3
-           for k in (track.n_sub, 2 * track.n_sub)}
+    err = {
+        k: np.abs(np.asarray(jax.jit(env_run, static_argnums=1)(params.plant0, k)) - tip_ref).max()
+        * 1e3
+        for k in (track.n_sub, 2 * track.n_sub)
+    }
     moved = np.abs(tip_ref - tip_ref[0]).max() * 1e3
     assert moved > 10.0  # a real motion (mm), not a hold
-    assert err[track.n_sub] < INTEGRATOR_TIP_TOL_MM, f"ROS2 vs Kvaerno5: {err} mm over {moved:.3g} mm"
+    assert err[track.n_sub] < INTEGRATOR_TIP_TOL_MM, (
+        f"ROS2 vs Kvaerno5: {err} mm over {moved:.3g} mm"
+    )
     assert err[2 * track.n_sub] < err[track.n_sub] / 3
 
 
@@ -283,7 +332,11 @@ def test_baselines_rank():
     env = envs.PhalangeTrack()
     params = env.default_params
     key = jax.random.PRNGKey(3)
-    ret = {name: float(np.mean(policies.rollout(env, policies.BASELINES[name](), params, key, 4)["return"]))
-           for name in ("pd_cns", "zero", "random")}
+    ret = {
+        name: float(
+            np.mean(policies.rollout(env, policies.BASELINES[name](), params, key, 4)["return"])
+        )
+        for name in ("pd_cns", "zero", "random")
+    }
     assert ret["pd_cns"] > -5.0  # mean tip error well under 1 mm
     assert ret["zero"] < 20 * ret["pd_cns"] and ret["random"] < 20 * ret["pd_cns"]

@@ -46,8 +46,9 @@ def _flexion(n=121, t_end=2.0, length=0.04):
 
     def rot(a):
         c, s, z, o = np.cos(a), np.sin(a), np.zeros_like(a), np.ones_like(a)
-        return np.stack([np.stack([c, -s, z], -1), np.stack([s, c, z], -1),
-                         np.stack([z, z, o], -1)], -2)
+        return np.stack(
+            [np.stack([c, -s, z], -1), np.stack([s, c, z], -1), np.stack([z, z, o], -1)], -2
+        )
 
     up = np.array([0.0, length, 0.0])
     tip, vtip = rot(theta) @ up, rot(theta + np.radians(1.0)) @ up
@@ -58,15 +59,38 @@ def _flexion(n=121, t_end=2.0, length=0.04):
     f = 0.005 + 0.002 * np.outer(np.sin(theta), [1, 1, -1, -1])
     e = np.cumsum(f.sum(1)) * 1e-4
     energy = _Energy({"se": 0.5 * e}, {"de": 0.5 * e}, {"mtc": e}, 1e-9 * np.sin(t))
-    return _Traj(t, theta, tip, tip, tip / 2, vtip / 2, tip, vtip, insertion, origins,
-                 f / 1.6e5, f / 1e3, f, 0.1 * f, f, energy)
+    return _Traj(
+        t,
+        theta,
+        tip,
+        tip,
+        tip / 2,
+        vtip / 2,
+        tip,
+        vtip,
+        insertion,
+        origins,
+        f / 1.6e5,
+        f / 1e3,
+        f,
+        0.1 * f,
+        f,
+        energy,
+    )
 
 
 def test_write_all_writes_every_file_and_a_moving_gif(tmp_path):
     traj = _flexion()
     names = F.write_all(traj, tmp_path, "flexion", gif=True)
-    assert names == ["desired_angle.png", "postures.png", "com.png", "mtc_se.png", "pe.png",
-                     "energy.png", "animation.gif"]
+    assert names == [
+        "desired_angle.png",
+        "postures.png",
+        "com.png",
+        "mtc_se.png",
+        "pe.png",
+        "energy.png",
+        "animation.gif",
+    ]
     assert sorted(p.name for p in tmp_path.iterdir()) == sorted(names)
     for name in names[:-1]:
         with Image.open(tmp_path / name) as im:
@@ -82,8 +106,9 @@ def test_write_all_writes_every_file_and_a_moving_gif(tmp_path):
     assert moved.mean() > 0.005  # the phalange swung: many pixels changed by t = 1 s
     still = np.abs(frames[1] - frames[0]).sum(-1) > 60
     assert still.mean() < moved.mean()  # and the first frames hardly differ
-    assert F.write_all(traj._replace(energy=None), tmp_path / "b", "adduction", gif=False) == \
-        names[:5]
+    assert (
+        F.write_all(traj._replace(energy=None), tmp_path / "b", "adduction", gif=False) == names[:5]
+    )
 
 
 def test_draw_posture_draws_and_moves_one_posture():
@@ -93,8 +118,14 @@ def test_draw_posture_draws_and_moves_one_posture():
     ax = Figure().subplots()
     F.posture_axes(ax, "radial")
     pose = F._pose(traj, 0)
-    art = F.draw_posture(ax, **pose, forces=[1.0, 2.0, 3.0, 4.0], f_scale=4.0, view="radial",
-                         target=traj.desired_tip[0])
+    art = F.draw_posture(
+        ax,
+        **pose,
+        forces=[1.0, 2.0, 3.0, 4.0],
+        f_scale=4.0,
+        view="radial",
+        target=traj.desired_tip[0],
+    )
     n_lines = len(ax.lines)
     x, y = art["real"].get_data()
     np.testing.assert_allclose([x, y], [[0, 0], [0, 40]], atol=1e-9)  # base -> tip [mm]
@@ -103,8 +134,9 @@ def test_draw_posture_draws_and_moves_one_posture():
     again = F.draw_posture(ax, **F._pose(traj, 60), view="radial", artists=art)
     assert again is art and len(ax.lines) == n_lines  # moved, not redrawn
     x, y = art["real"].get_data()
-    np.testing.assert_allclose([x[1], y[1]], 40 * np.array([-np.sin(np.radians(30)),
-                                                            np.cos(np.radians(30))]), atol=1e-6)
+    np.testing.assert_allclose(
+        [x[1], y[1]], 40 * np.array([-np.sin(np.radians(30)), np.cos(np.radians(30))]), atol=1e-6
+    )
     xs, ys = art["tendons"][2].get_data()  # MTU 3: origin H_3 -> insertion P_3 (X0, Y0)
     np.testing.assert_allclose([xs[0], ys[0]], 1e3 * traj.origins[2, :2])
     np.testing.assert_allclose([xs[1], ys[1]], 1e3 * traj.insertion[60, 2, :2])
@@ -115,7 +147,9 @@ def test_draw_posture_draws_and_moves_one_posture():
 
 
 def test_import_does_not_load_matplotlib():
-    code = ("import sys, jaxphal; before = set(sys.modules); import jaxphal._figures; "
-            "print(sorted(m for m in set(sys.modules) - before if m.startswith('matplotlib')))")
+    code = (
+        "import sys, jaxphal; before = set(sys.modules); import jaxphal._figures; "
+        "print(sorted(m for m in set(sys.modules) - before if m.startswith('matplotlib')))"
+    )
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert r.stdout.strip() == "[]"

@@ -13,19 +13,23 @@ import pytest
 
 import jaxphal as jp
 from conftest import config_path
+from jaxphal import _metrics
 from jaxphal._cli import main
 from jaxphal._grad import Objective, rollout, sensitivities, tune, value_and_grad
 from jaxphal._solve import _Newton, _VeryChord
-from jaxphal import _metrics
 
 GRAD_RTOL = 1e-3  # AD vs central FD, relative
 # AD at the default tolerances (rtol 1e-6) vs FD at tight ones: bounded by the solve's own
 # accuracy, 0.1-0.3% for flexion (README), not by AD.
 DEFAULT_TOL_GRAD_RTOL = 1e-2
 RESOLVABLE = 1e-2  # components smaller than this fraction of the gradient are below FD noise
-TIGHT = {"solver.rtol": 1e-10, "solver.atol": 1e-13, "solver.max_steps": 100_000,
-         "solver.root_finder": "newton",  # chord can stall at this tolerance (see README)
-         "sim.energy": False}
+TIGHT = {
+    "solver.rtol": 1e-10,
+    "solver.atol": 1e-13,
+    "solver.max_steps": 100_000,
+    "solver.root_finder": "newton",  # chord can stall at this tolerance (see README)
+    "sim.energy": False,
+}
 
 
 def _log_gain_loss(case):
@@ -67,15 +71,18 @@ def test_gain_gradients_match_finite_differences_at_reference(case):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("case, points", [
-    # (K_P, R_D) = (3e4, 1) is left out: at rtol 1e-10 that lightly damped high-gain loop
-    # makes the solver crawl (100k steps); it solves fine at the default tolerance.
-    ("flexion", [(1e3, 1.0), (1e3, 100.0), (1e4, 10.0), (3e4, 100.0)]),
-    ("adduction", [(1e3, 1.0), (3e4, 100.0)]),
-    # Circumduction with K_P >= 1e3 drives tendons slack and chattering (F_SE hits 0,
-    # thousands of steps): FD is ill-posed there, so its grid stays in the stable range.
-    ("circumduction", [(10.0, 1.0), (200.0, 50.0)]),
-])
+@pytest.mark.parametrize(
+    "case, points",
+    [
+        # (K_P, R_D) = (3e4, 1) is left out: at rtol 1e-10 that lightly damped high-gain loop
+        # makes the solver crawl (100k steps); it solves fine at the default tolerance.
+        ("flexion", [(1e3, 1.0), (1e3, 100.0), (1e4, 10.0), (3e4, 100.0)]),
+        ("adduction", [(1e3, 1.0), (3e4, 100.0)]),
+        # Circumduction with K_P >= 1e3 drives tendons slack and chattering (F_SE hits 0,
+        # thousands of steps): FD is ill-posed there, so its grid stays in the stable range.
+        ("circumduction", [(10.0, 1.0), (200.0, 50.0)]),
+    ],
+)
 def test_gain_gradients_match_finite_differences_across_gains(case, points):
     _check_against_fd(case, points)
 
@@ -99,8 +106,9 @@ def test_failed_stage_solve_has_finite_root_and_tangent(finder):
 
 def test_successful_stage_solve_is_unchanged():
     a = 0.1
-    (y, result), (dy, _) = jax.jvp(lambda a: _toy_root(_Newton, a), (jnp.array(a),),
-                                   (jnp.ones(()),))
+    (y, result), (dy, _) = jax.jvp(
+        lambda a: _toy_root(_Newton, a), (jnp.array(a),), (jnp.ones(()),)
+    )
     y_true = np.expm1(-4.5 * a) / a
     dy_true = -(y_true + 4.5 * np.exp(-4.5 * a)) / a  # implicit function theorem
     assert result == optx.RESULTS.successful._value
@@ -114,8 +122,9 @@ def test_gradient_survives_a_failed_stage_solve():
     # differences of the tight-tolerance loss to within the default tolerances' accuracy.
     kp, rd = 3758.146579122391, 35.03135080519894
     cfg = jp.load_config(config_path("flexion"), {"controller.kp": kp, "controller.rd": rd})
-    _, grad, _, _ = value_and_grad(cfg, ["controller.kp"], Objective.parse("tracking_mse_mm2"),
-                                   "forward")
+    _, grad, _, _ = value_and_grad(
+        cfg, ["controller.kp"], Objective.parse("tracking_mse_mm2"), "forward"
+    )
     ad = kp * float(grad["controller.kp"])  # d loss / d log K_P
     f, _ = _tight_fns("flexion")
     z, e = jnp.log(jnp.array([kp, rd])), jnp.array([1e-3, 0.0])
@@ -138,8 +147,14 @@ def test_forward_and_reverse_modes_agree():
 
 def test_short_tuning_run_decreases_objective(tmp_path):
     cfg = jp.load_config(config_path("circumduction"), {"sim.t_end": 30.0, "sim.save_dt": 0.5})
-    info = tune(cfg, ["controller.kp", "controller.rd"], Objective.parse("default"), steps=4,
-                out=tmp_path, progress=False)
+    info = tune(
+        cfg,
+        ["controller.kp", "controller.rd"],
+        Objective.parse("default"),
+        steps=4,
+        out=tmp_path,
+        progress=False,
+    )
     assert info["best_loss"] < 0.99 * info["initial_loss"]
     history = np.loadtxt(tmp_path / "history.csv", delimiter=",", skiprows=1)
     assert history.shape[0] == 4 and history[-1, 1] < history[0, 1]
@@ -153,9 +168,27 @@ def test_tuning_stops_on_non_finite_loss_and_keeps_best(tmp_path, capsys):
     # ~1000 N/m, where circumduction's tendons
     # chatter slack/taut and the solve runs out of steps: the loss is non-finite, the run
     # stops with a one-line message, and the best-so-far config stays on disk.
-    code = main(["tune", str(config_path("circumduction")), "--wrt", "controller.kp",
-                 "--loss", "tracking_mse_mm2", "--steps", "5", "--lr", "3", "--out", str(tmp_path), "-q",
-                 "--set", "solver.max_steps=1500", "--set", "sim.t_end=30.0"])
+    code = main(
+        [
+            "tune",
+            str(config_path("circumduction")),
+            "--wrt",
+            "controller.kp",
+            "--loss",
+            "tracking_mse_mm2",
+            "--steps",
+            "5",
+            "--lr",
+            "3",
+            "--out",
+            str(tmp_path),
+            "-q",
+            "--set",
+            "solver.max_steps=1500",
+            "--set",
+            "sim.t_end=30.0",
+        ]
+    )
     err = capsys.readouterr().err
     assert code == 1 and "non-finite loss" in err and len(err.strip().splitlines()) == 1
     history = np.loadtxt(tmp_path / "history.csv", delimiter=",", skiprows=1, ndmin=2)
@@ -167,9 +200,25 @@ def test_tuning_stops_on_non_finite_loss_and_keeps_best(tmp_path, capsys):
 def test_trajectory_tuning_writes_a_parseable_history(tmp_path):
     """`--wrt command.offsets` tunes a (K, 3) leaf: its columns are named
     command.offsets[k,j], so history.csv must quote them to stay one field each."""
-    code = main(["tune", str(config_path("flexion_fast")), "--wrt", "command.offsets",
-                 "--knots", "2", "--loss", "tip_mse_mm2=1,active_effort=1e-3", "--lr", "0.01",
-                 "--steps", "2", "--out", str(tmp_path), "-q"])
+    code = main(
+        [
+            "tune",
+            str(config_path("flexion_fast")),
+            "--wrt",
+            "command.offsets",
+            "--knots",
+            "2",
+            "--loss",
+            "tip_mse_mm2=1,active_effort=1e-3",
+            "--lr",
+            "0.01",
+            "--steps",
+            "2",
+            "--out",
+            str(tmp_path),
+            "-q",
+        ]
+    )
     assert code == 0
     with open(tmp_path / "history.csv", newline="") as f:
         rows = list(csv.reader(f))
@@ -182,8 +231,16 @@ def test_trajectory_tuning_writes_a_parseable_history(tmp_path):
 
 
 def test_grad_cli_prints_json(capsys):
-    code = main(["grad", str(config_path("circumduction")), "--wrt", "controller.kp,controller.rd",
-                 "--set", "sim.t_end=20.0"])
+    code = main(
+        [
+            "grad",
+            str(config_path("circumduction")),
+            "--wrt",
+            "controller.kp,controller.rd",
+            "--set",
+            "sim.t_end=20.0",
+        ]
+    )
     out = json.loads(capsys.readouterr().out)
     assert code == 0 and out["mode"] == "forward"
     assert set(out["grad"]) == {"controller.kp", "controller.rd"}

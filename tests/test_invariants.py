@@ -23,7 +23,9 @@ def test_energy_balance_closes(case):
 def test_energy_residual_shrinks_with_tolerance():
     """The residual is integration error, not a modelling error: it converges."""
     loose = float(_metrics.energy_residual(simulated("flexion")))
-    tight = jp.simulate(jp.load_config(config_path("flexion"), {"solver.rtol": 1e-8, "solver.atol": 1e-11}))
+    tight = jp.simulate(
+        jp.load_config(config_path("flexion"), {"solver.rtol": 1e-8, "solver.atol": 1e-11})
+    )
     assert float(_metrics.energy_residual(tight)) < loose / 10
 
 

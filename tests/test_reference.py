@@ -1,4 +1,4 @@
-"""jaxphal against the independent NumPy/SciPy implementation of docs/model.md (tests/reference.py)."""
+"""jaxphal against the independent NumPy/SciPy implementation (tests/reference.py)."""
 
 import numpy as np
 import pytest

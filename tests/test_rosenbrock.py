@@ -18,9 +18,17 @@ EXACT = lambda t: 1.0 / (1.0 + t**2)  # noqa: E731
 
 
 def _fixed_step(n: int, ts):
-    return dfx.diffeqsolve(NONLINEAR, Rodas4(), 0.0, 2.0, 2.0 / n, jnp.ones(1),
-                           stepsize_controller=dfx.ConstantStepSize(),
-                           saveat=dfx.SaveAt(ts=ts), max_steps=None).ys[:, 0]
+    return dfx.diffeqsolve(
+        NONLINEAR,
+        Rodas4(),
+        0.0,
+        2.0,
+        2.0 / n,
+        jnp.ones(1),
+        stepsize_controller=dfx.ConstantStepSize(),
+        saveat=dfx.SaveAt(ts=ts),
+        max_steps=None,
+    ).ys[:, 0]
 
 
 def test_order_four_and_dense_output_order_three():
@@ -44,9 +52,16 @@ def test_stiff_prothero_robinson_takes_large_steps():
     stiffly accurate, so the adaptive solve stays on the smooth solution to the tolerance
     with steps up to ~1e5 times the stiff time scale."""
     term = dfx.ODETerm(lambda t, y, args: -1e6 * (y - jnp.sin(t)) + jnp.cos(t))
-    sol = dfx.diffeqsolve(term, Rodas4(), 0.0, 10.0, None, jnp.zeros(1),
-                          stepsize_controller=dfx.PIDController(rtol=1e-7, atol=1e-9),
-                          saveat=dfx.SaveAt(steps=True))
+    sol = dfx.diffeqsolve(
+        term,
+        Rodas4(),
+        0.0,
+        10.0,
+        None,
+        jnp.zeros(1),
+        stepsize_controller=dfx.PIDController(rtol=1e-7, atol=1e-9),
+        saveat=dfx.SaveAt(steps=True),
+    )
     t = np.asarray(sol.ts)
     t, y = t[np.isfinite(t)], np.asarray(sol.ys[:, 0])[np.isfinite(t)]
     assert np.abs(y - np.sin(t)).max() < 1e-6
@@ -72,8 +87,15 @@ def test_sweep_batching_gives_the_same_steps():
     ks = jnp.linspace(1.0, 50.0, 5)
 
     def step(batching):
-        return np.asarray(jax.vmap(lambda k: jnp.stack(Rodas4(batching=batching).step(
-            term, 0.0, 0.3, jnp.array([1.0, 0.5, -0.2]), k, None, False)[:2]))(ks))
+        return np.asarray(
+            jax.vmap(
+                lambda k: jnp.stack(
+                    Rodas4(batching=batching).step(
+                        term, 0.0, 0.3, jnp.array([1.0, 0.5, -0.2]), k, None, False
+                    )[:2]
+                )
+            )(ks)
+        )
 
     cpu = step("cpu")
     np.testing.assert_allclose(cpu, step("vmap"), rtol=1e-13, atol=1e-15)
@@ -93,28 +115,32 @@ def test_shipped_cases_match_reference_with_rodas4(case):
         err_mm = np.abs(getattr(ours, f"{body}_com") - ref[f"{body}_com"]).max() * 1e3
         assert err_mm < COM_TOL_MM, f"{case} {body} COM differs by {err_mm:.3g} mm"
     for name in ("q_se", "q_pe", "f_se", "f_pe", "eps"):
-        rel = (np.abs(getattr(ours, name) - ref[name]).max(axis=0)
-               / np.abs(ref[name]).max(axis=0)).max()
+        rel = (
+            np.abs(getattr(ours, name) - ref[name]).max(axis=0) / np.abs(ref[name]).max(axis=0)
+        ).max()
         assert rel < EXT_RTOL, f"{case} {name}: relative error {rel:.3g}"
 
 
 def test_vmapped_sweep_rows_equal_single_solves():
     """A Rodas4 sweep (vmapped solve) gives each member's own solve, to the accuracy of
     two rtol-1e-9 solutions (test_sweep.py's ROW_RTOL)."""
+    from test_sweep import FAST, ROOT, ROW_RTOL
+
     import jaxphal
     from jaxphal import _metrics
     from jaxphal._config import set_param
-    from test_sweep import FAST, ROOT, ROW_RTOL
 
-    config = jaxphal.load_config(ROOT / "configs" / "flexion_fast.toml",
-                                 [*FAST, "solver.name=rodas4"])
+    config = jaxphal.load_config(
+        ROOT / "configs" / "flexion_fast.toml", [*FAST, "solver.name=rodas4"]
+    )
     kps = np.array([300.0, 3000.0])
     table = jaxphal.sweep(config, {"controller.kp": kps}).table
     assert list(table["status"]) == ["ok", "ok"]
     for i, kp in enumerate(kps):
         traj = jaxphal.solve(set_param(config.params, "controller.kp", kp), config.options)
-        np.testing.assert_allclose(table["tracking_mse_mm2"][i],
-                                   float(_metrics.tracking_mse_mm2(traj)), rtol=ROW_RTOL)
+        np.testing.assert_allclose(
+            table["tracking_mse_mm2"][i], float(_metrics.tracking_mse_mm2(traj)), rtol=ROW_RTOL
+        )
 
 
 # A block lower-triangular field: a' depends on a, b' on (a, b), q' (a quadrature) on
@@ -141,12 +167,12 @@ def test_block_triangular_solve_matches_dense(batching, block_field):
     y0 = jnp.array([1.0, 0.5, -0.2, 0.3, 0.7, 0.0, 0.0])
 
     def step(solver):
-        return jax.vmap(lambda k: jnp.stack(solver.step(term, 0.0, 0.3, y0, k, None, False)[:2])
-                        )(ks)
+        return jax.vmap(lambda k: jnp.stack(solver.step(term, 0.0, 0.3, y0, k, None, False)[:2]))(
+            ks
+        )
 
     dense = np.asarray(step(Rodas4()))
-    blocked = np.asarray(step(Rodas4(blocks=(2, 5), batching=batching,
-                                     block_field=block_field)))
+    blocked = np.asarray(step(Rodas4(blocks=(2, 5), batching=batching, block_field=block_field)))
     np.testing.assert_allclose(blocked, dense, rtol=1e-12, atol=1e-14)
 
 
@@ -164,17 +190,22 @@ def test_model_jacobian_is_block_lower_triangular(case):
     nonzero), so no structural zero is an accident of the reference values; and Rodas4's
     block-by-block Jacobian of the field of the blocks equals the dense one."""
     from jax.flatten_util import ravel_pytree
+    from test_sweep import ROOT
 
     import jaxphal
     from jaxphal._dynamics import initial_state, vector_field
     from jaxphal._solve import causal_blocks
-    from test_sweep import ROOT
 
     config = jaxphal.load_config(ROOT / "configs" / f"{case}.toml", ["sim.t_end=2.0"])
     rng = np.random.default_rng(1)
     params = jax.tree_util.tree_map(
-        lambda x: x * rng.uniform(0.5, 2.0, np.shape(x)) + (x == 0) * rng.uniform(0.1, 1.0, np.shape(x))
-        if jnp.issubdtype(jnp.asarray(x).dtype, jnp.floating) else x, config.params)
+        lambda x: (
+            x * rng.uniform(0.5, 2.0, np.shape(x)) + (x == 0) * rng.uniform(0.1, 1.0, np.shape(x))
+            if jnp.issubdtype(jnp.asarray(x).dtype, jnp.floating)
+            else x
+        ),
+        config.params,
+    )
     rest = initial_state(params, energy=False)
     n_cns = ravel_pytree((rest.virtual, rest.q_d))[0].size
     n_phys = ravel_pytree(rest)[0].size
@@ -187,15 +218,19 @@ def test_model_jacobian_is_block_lower_triangular(case):
     for i in (5, 15):
         y = ravel_pytree(jax.tree_util.tree_map(lambda x: x[i], states))[0]
         y = y + 1e-3 * rng.normal(size=y.shape)
-        jac = np.asarray(jax.jacfwd(lambda z: ravel_pytree(
-            vector_field(0.1 * i, unravel(z), params))[0])(y))
+        jac = np.asarray(
+            jax.jacfwd(lambda z: ravel_pytree(vector_field(0.1 * i, unravel(z), params))[0])(y)
+        )
         assert jac.shape == (n_phys + 14, n_phys + 14)
         assert np.any(jac[:n_cns, :n_cns]) and np.any(jac[n_cns:n_phys, :n_cns])
         assert not np.any(jac[:n_cns, n_cns:]), "the CNS depends on the plant or ledger"
         assert not np.any(jac[:, n_phys:]), "something depends on the energy ledger"
         f0, jac_t = Rodas4(blocks=blocks)._jacobian(f, 0.1 * i, y, params)
         f0_b, jac_t_b = Rodas4(blocks=blocks, block_field=block_field)._jacobian(
-            f, 0.1 * i, y, params)
-        np.testing.assert_allclose(jac_t_b[:, 1:], jac[:, :n_phys], rtol=1e-12, atol=1e-12 * np.abs(jac).max())
+            f, 0.1 * i, y, params
+        )
+        np.testing.assert_allclose(
+            jac_t_b[:, 1:], jac[:, :n_phys], rtol=1e-12, atol=1e-12 * np.abs(jac).max()
+        )
         np.testing.assert_allclose(jac_t_b, jac_t, rtol=1e-12, atol=1e-12 * np.abs(jac).max())
         np.testing.assert_allclose(f0_b, f0, rtol=1e-13, atol=1e-13 * np.abs(f0).max())

@@ -50,11 +50,17 @@ def test_rows_equal_single_solves(config, table):
         for path in GRID:
             p = set_param(p, path, table[path][i])
         traj = jaxphal.solve(p, config.options)
-        for name, fn in (("tracking_mse_mm2", _metrics.tracking_mse_mm2),
-                         ("tip_max_mm", _metrics.tip_max_mm), ("effort", _metrics.effort)):
+        for name, fn in (
+            ("tracking_mse_mm2", _metrics.tracking_mse_mm2),
+            ("tip_max_mm", _metrics.tip_max_mm),
+            ("effort", _metrics.effort),
+        ):
             np.testing.assert_allclose(table[name][i], float(fn(traj)), rtol=ROW_RTOL)
-        np.testing.assert_allclose([table[f"f_se_peak_{k}"][i] for k in range(1, 5)],
-                                   np.asarray(_metrics.peak_force(traj)), rtol=ROW_RTOL)
+        np.testing.assert_allclose(
+            [table[f"f_se_peak_{k}"][i] for k in range(1, 5)],
+            np.asarray(_metrics.peak_force(traj)),
+            rtol=ROW_RTOL,
+        )
 
 
 def test_factorial_and_zip_order():
@@ -119,11 +125,16 @@ print(json.dumps({k: [str(x) for x in v] if k == "status" else v.tolist() for k,
 
 def _tables(envs: list[dict]) -> list[dict]:
     """The sweep table printed by `_SUBPROCESS` in each of len(envs) processes run at once."""
-    procs = [subprocess.Popen([sys.executable, "-c", _SUBPROCESS,
-                               str(ROOT / "configs" / "flexion_fast.toml"), *FAST],
-                              env=dict(os.environ, JAX_PLATFORMS="cpu", **e),
-                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-             for e in envs]
+    procs = [
+        subprocess.Popen(
+            [sys.executable, "-c", _SUBPROCESS, str(ROOT / "configs" / "flexion_fast.toml"), *FAST],
+            env=dict(os.environ, JAX_PLATFORMS="cpu", **e),
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
+        for e in envs
+    ]
     try:
         outs = [p.communicate(timeout=600) for p in procs]
     finally:  # a process waiting for a peer that failed would otherwise stay behind
@@ -195,8 +206,20 @@ def test_bad_grid_specs(spec, message):
 )
 def test_sweep_cli_errors_are_one_line(args, message, tmp_path):
     run = subprocess.run(
-        [sys.executable, "-m", "jaxphal", "sweep", str(ROOT / "configs" / "flexion_fast.toml"),
-         "--out", str(tmp_path / "o"), *args], capture_output=True, text=True, timeout=120)
+        [
+            sys.executable,
+            "-m",
+            "jaxphal",
+            "sweep",
+            str(ROOT / "configs" / "flexion_fast.toml"),
+            "--out",
+            str(tmp_path / "o"),
+            *args,
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert run.returncode == 2
     lines = run.stderr.strip().splitlines()
     assert len(lines) == 1 and message in lines[0], run.stderr
@@ -208,11 +231,30 @@ def test_sweep_cli_writes_results_summary_and_heatmap(table, tmp_path):
     1-device table (same members per device and call), bit for bit, and its files."""
     out = tmp_path / "s"
     run = subprocess.run(
-        [sys.executable, "-m", "jaxphal", "sweep", str(ROOT / "configs" / "flexion_fast.toml"),
-         *sum((["--set", s] for s in FAST), []), "--grid", "controller.kp=300,3000",
-         "--grid", "mtu.kse=1.6e5,4e5", "--chunk", "2", "--cpu-devices", "2",
-         "--out", str(out), "-q"],
-        env=dict(os.environ, JAX_PLATFORMS="cpu"), capture_output=True, text=True, timeout=600)
+        [
+            sys.executable,
+            "-m",
+            "jaxphal",
+            "sweep",
+            str(ROOT / "configs" / "flexion_fast.toml"),
+            *sum((["--set", s] for s in FAST), []),
+            "--grid",
+            "controller.kp=300,3000",
+            "--grid",
+            "mtu.kse=1.6e5,4e5",
+            "--chunk",
+            "2",
+            "--cpu-devices",
+            "2",
+            "--out",
+            str(out),
+            "-q",
+        ],
+        env=dict(os.environ, JAX_PLATFORMS="cpu"),
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
     assert run.returncode == 0, run.stderr[-2000:]
     summary = json.loads((out / "summary.json").read_text())
     assert summary["members"] == 4 and summary["failures"] == 0 and len(summary["devices"]) == 2
@@ -221,13 +263,23 @@ def test_sweep_cli_writes_results_summary_and_heatmap(table, tmp_path):
     lines = (out / "results.csv").read_text().splitlines()
     header = lines[0].split(",")
     assert header[:2] == ["controller.kp", "mtu.kse"] and header[-1] == "status"
-    assert {"tracking_mse_mm2", "tracking_rms_mm", "tip_max_mm", "effort", "steps",
-            "f_se_peak_1", "f_se_min_4"} <= set(header)
+    assert {
+        "tracking_mse_mm2",
+        "tracking_rms_mm",
+        "tip_max_mm",
+        "effort",
+        "steps",
+        "f_se_peak_1",
+        "f_se_min_4",
+    } <= set(header)
     assert header == list(table)
     for name, col in zip(header, zip(*(line.split(",") for line in lines[1:]))):
         expected = table[name]
-        assert list(col) == ([str(x) for x in expected] if name in ("status", "steps")
-                             else [repr(float(x)) for x in expected]), name
+        assert list(col) == (
+            [str(x) for x in expected]
+            if name in ("status", "steps")
+            else [repr(float(x)) for x in expected]
+        ), name
 
 
 @pytest.mark.parametrize("transpose", [False, True])
@@ -248,6 +300,7 @@ def test_lu_matches_lineax(transpose):
         def one(a, b):
             op = lx.MatrixLinearOperator(a)
             return lx.linear_solve(op.T if transpose else op, b, solver).value
+
         return np.asarray(jax.vmap(one)(a, b))
 
     x = solve_with(LU())

@@ -22,7 +22,9 @@ ROOT = __import__("pathlib").Path(__file__).resolve().parent.parent
 @pytest.fixture(scope="module")
 def short_run(tmp_path_factory):
     out = tmp_path_factory.mktemp("ppo")
-    cfg = ppo.PPOConfig(env="PhalangeTrack", total_steps=64 * 32 * 60, num_envs=64, rollout=32, seed=1)
+    cfg = ppo.PPOConfig(
+        env="PhalangeTrack", total_steps=64 * 32 * 60, num_envs=64, rollout=32, seed=1
+    )
     result = ppo.train(cfg, out, checkpoint_every=20, progress=False, eval_episodes=0)
     return cfg, out, result
 
@@ -43,11 +45,16 @@ def test_checkpoint_reloads(short_run):
     cfg, out, result = short_run
     model, meta = _agent.load(out / "checkpoint.eqx")
     assert meta["iteration"] == cfg.iterations and meta["ppo"]["env"] == "PhalangeTrack"
-    same = jax.tree_util.tree_map(lambda a, b: bool(np.array_equal(a, b)),
-                                  jax.tree_util.tree_leaves(model), jax.tree_util.tree_leaves(result["model"]))
+    same = jax.tree_util.tree_map(
+        lambda a, b: bool(np.array_equal(a, b)),
+        jax.tree_util.tree_leaves(model),
+        jax.tree_util.tree_leaves(result["model"]),
+    )
     assert all(same)
     env = envs.PhalangeTrack()
-    obs, _ = jax.vmap(env.reset, (0, None))(jax.random.split(jax.random.PRNGKey(0), 8), env.default_params)
+    obs, _ = jax.vmap(env.reset, (0, None))(
+        jax.random.split(jax.random.PRNGKey(0), 8), env.default_params
+    )
     act = eqx.filter_jit(lambda m, o: jax.vmap(m.act)(o))
     assert np.array_equal(np.asarray(act(model, obs)), np.asarray(act(result["model"], obs)))
 
@@ -61,8 +68,13 @@ def test_best_policy_is_kept(short_run):
     model, meta = _agent.load(out / "best.eqx")
     assert meta["select_return"] == max(scored)
     env = envs.PhalangeTrack()
-    again = policies.rollout(env, _agent.as_policy(model), env.default_params,
-                             jax.random.PRNGKey(cfg.seed + 1), cfg.select_episodes)["return"]
+    again = policies.rollout(
+        env,
+        _agent.as_policy(model),
+        env.default_params,
+        jax.random.PRNGKey(cfg.seed + 1),
+        cfg.select_episodes,
+    )["return"]
     np.testing.assert_allclose(float(np.mean(again)), max(scored), rtol=1e-9)
 
 
@@ -74,13 +86,22 @@ def test_resume_continues(short_run, tmp_path):
     for name in ("checkpoint.eqx", "checkpoint.json", "optimizer.eqx"):
         shutil.copy(out / name, tmp_path / name)
     with pytest.raises(ValueError, match="different settings"):
-        ppo.train(ppo.PPOConfig(**{**ppo.dataclasses.asdict(cfg), "lr": 1e-3}), tmp_path, resume=True,
-                  progress=False, eval_episodes=0)
+        ppo.train(
+            ppo.PPOConfig(**{**ppo.dataclasses.asdict(cfg), "lr": 1e-3}),
+            tmp_path,
+            resume=True,
+            progress=False,
+            eval_episodes=0,
+        )
     res = ppo.train(cfg, tmp_path, resume=True, progress=False, eval_episodes=0)
     assert len(res["history"]) == cfg.iterations  # nothing left to run: same history back
     # Without best.eqx the resumed run's best is its restored model, not a fresh one.
-    same = [np.array_equal(a, b) for a, b in zip(jax.tree_util.tree_leaves(res["best"]),
-                                                 jax.tree_util.tree_leaves(res["model"]))]
+    same = [
+        np.array_equal(a, b)
+        for a, b in zip(
+            jax.tree_util.tree_leaves(res["best"]), jax.tree_util.tree_leaves(res["model"])
+        )
+    ]
     assert all(same)
 
 
@@ -88,15 +109,25 @@ def test_resume_continues(short_run, tmp_path):
 def test_trained_policy_beats_zero_and_random(short_run):
     _, _, result = short_run
     env = envs.PhalangeTrack()
-    rows = evaluate(env, env.default_params, {"ppo": _agent.as_policy(result["model"])},
-                    episodes=4, baselines=("zero", "random"))
+    rows = evaluate(
+        env,
+        env.default_params,
+        {"ppo": _agent.as_policy(result["model"])},
+        episodes=4,
+        baselines=("zero", "random"),
+    )
     assert rows["ppo"]["return_mean"] > 0.5 * rows["zero"]["return_mean"]
     assert rows["ppo"]["return_mean"] > 0.5 * rows["random"]["return_mean"]
 
 
 def _cli(*args):
-    return subprocess.run([sys.executable, "-m", "jaxphal", *args], cwd=ROOT, capture_output=True,
-                          text=True, timeout=300)
+    return subprocess.run(
+        [sys.executable, "-m", "jaxphal", *args],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
 
 
 @pytest.mark.parametrize("command", ["train", "evaluate"])
@@ -105,15 +136,18 @@ def test_cli_help(command):
     assert r.returncode == 0 and "usage" in r.stdout
 
 
-@pytest.mark.parametrize("args, message", [
-    (("train", "--out", "x", "--steps", "-5"), "--steps: must be > 0"),
-    (("train", "--out", "x", "--env", "Nope"), "--env: expected one of"),
-    (("train", "--env", "PhalangeTrack"), "--out"),
-    (("train", "--out", "x", "--num-envs", "3", "--rollout", "3"), "must be divisible by 4"),
-    (("evaluate", "--checkpoint", "no/such.eqx"), "not found"),
-    (("evaluate", "--env", "PhalangeReach", "--episodes", "0"), "--episodes: must be > 0"),
-    (("evaluate",), "--env: required"),
-])
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (("train", "--out", "x", "--steps", "-5"), "--steps: must be > 0"),
+        (("train", "--out", "x", "--env", "Nope"), "--env: expected one of"),
+        (("train", "--env", "PhalangeTrack"), "--out"),
+        (("train", "--out", "x", "--num-envs", "3", "--rollout", "3"), "must be divisible by 4"),
+        (("evaluate", "--checkpoint", "no/such.eqx"), "not found"),
+        (("evaluate", "--env", "PhalangeReach", "--episodes", "0"), "--episodes: must be > 0"),
+        (("evaluate",), "--env: required"),
+    ],
+)
 def test_cli_bad_input_one_line(args, message):
     r = _cli(*args)
     assert r.returncode == 2
@@ -125,7 +159,9 @@ def test_cli_bad_input_one_line(args, message):
 def test_shipped_training_run_learns(tmp_path):
     """The README's run (3M env steps, ~5 min): mean tip error under 1 mm and a return
     within a few times the PD CNS's, far from zero and random."""
-    result = ppo.train(ppo.PPOConfig(env="PhalangeTrack"), tmp_path, progress=False, eval_episodes=8)
+    result = ppo.train(
+        ppo.PPOConfig(env="PhalangeTrack"), tmp_path, progress=False, eval_episodes=8
+    )
     rows = result["eval"]
     assert rows["ppo"]["tip_error_mm"] < 1.0 and rows["ppo"]["terminated"] == 0.0
     assert rows["ppo"]["return_mean"] > 0.05 * rows["zero"]["return_mean"]

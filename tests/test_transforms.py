@@ -16,8 +16,9 @@ from jaxphal import _metrics
 
 @pytest.fixture(scope="module")
 def short():
-    cfg = jp.load_config(config_path("flexion"), {"sim.t_end": 15.0, "sim.save_dt": 0.5,
-                                                  "sim.energy": False})
+    cfg = jp.load_config(
+        config_path("flexion"), {"sim.t_end": 15.0, "sim.save_dt": 0.5, "sim.energy": False}
+    )
     return cfg
 
 
@@ -43,8 +44,9 @@ def test_vmap_over_gains_matches_individual_runs(short):
 
 def test_grad_composes_and_matches_forward_mode(short):
     def loss(kp, adjoint):
-        traj = jp.solve(jp.set_param(short.params, "controller.kp", kp), short.options,
-                        adjoint=adjoint)
+        traj = jp.solve(
+            jp.set_param(short.params, "controller.kp", kp), short.options, adjoint=adjoint
+        )
         return _metrics.tip_mse_mm2(traj)
 
     kp = jnp.asarray(6.7e3)

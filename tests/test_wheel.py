@@ -31,17 +31,39 @@ def venv(tmp_path_factory):
     """A fresh venv holding the built wheel; its dependencies come from this environment
     through a .pth line (which does not run this environment's editable-install hooks)."""
     tmp = tmp_path_factory.mktemp("wheel")
-    subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "-q", "-w", str(tmp), str(ROOT)],
-                   check=True, capture_output=True, timeout=600)
+    subprocess.run(
+        [sys.executable, "-m", "pip", "wheel", "--no-deps", "-q", "-w", str(tmp), str(ROOT)],
+        check=True,
+        capture_output=True,
+        timeout=600,
+    )
     wheel = next(tmp.glob("jaxphal-*.whl"))
     env = tmp / "venv"
     subprocess.run([sys.executable, "-m", "venv", "--without-pip", str(env)], check=True)
     python = env / "bin" / "python"
-    purelib = subprocess.run([python, "-c", "import sysconfig; print(sysconfig.get_paths()['purelib'])"],
-                             check=True, capture_output=True, text=True).stdout.strip()
+    purelib = subprocess.run(
+        [python, "-c", "import sysconfig; print(sysconfig.get_paths()['purelib'])"],
+        check=True,
+        capture_output=True,
+        text=True,
+    ).stdout.strip()
     Path(purelib, "_dependencies.pth").write_text(sysconfig.get_paths()["purelib"] + "\n")
-    subprocess.run([sys.executable, "-m", "pip", "--python", str(python), "install", "--no-deps",
-                    "-q", str(wheel)], check=True, capture_output=True, timeout=300)
+    subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "pip",
+            "--python",
+            str(python),
+            "install",
+            "--no-deps",
+            "-q",
+            str(wheel),
+        ],
+        check=True,
+        capture_output=True,
+        timeout=300,
+    )
     return wheel, env, Path(purelib)
 
 
@@ -61,19 +83,34 @@ def test_wheel_runs_the_main_job_and_both_envs_from_anywhere(venv, tmp_path):
     _, env, purelib = venv
     run_env = {k: v for k, v in os.environ.items() if k not in ("PYTHONPATH", "EQX_ON_ERROR")}
     run_env["JAXPHAL_CACHE_DIR"] = str(tmp_path / "cache")
-    cmd = [env / "bin" / "jaxphal", "simulate", "flexion", "--set", "sim.t_end=1", "--out", "out",
-           "-q"]
+    cmd = [
+        env / "bin" / "jaxphal",
+        "simulate",
+        "flexion",
+        "--set",
+        "sim.t_end=1",
+        "--out",
+        "out",
+        "-q",
+    ]
     sources = []
     for _ in range(2):  # first run compiles; the repeat loads the solve from the cache
-        done = subprocess.run(cmd, cwd=tmp_path, env=run_env, capture_output=True, text=True,
-                              timeout=600)
+        done = subprocess.run(
+            cmd, cwd=tmp_path, env=run_env, capture_output=True, text=True, timeout=600
+        )
         assert done.returncode == 0, done.stderr
         summary = json.loads((tmp_path / "out" / "summary.json").read_text())
         assert summary["status"] == "ok"
         sources.append(summary["timings"]["source"])
     assert sources == ["compiled", "disk"]
     assert (tmp_path / "out" / "figures" / "animation.gif").stat().st_size > 10_000
-    done = subprocess.run([env / "bin" / "python", "-c", STEP_BOTH_IDS], cwd=tmp_path,
-                          env=run_env, capture_output=True, text=True, timeout=600)
+    done = subprocess.run(
+        [env / "bin" / "python", "-c", STEP_BOTH_IDS],
+        cwd=tmp_path,
+        env=run_env,
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
     assert done.returncode == 0, done.stderr
     assert done.stdout.strip().startswith(str(purelib)), done.stdout  # the wheel, not the checkout

@@ -62,13 +62,23 @@ class ActorCritic(eqx.Module):
 
     def __init__(self, cfg: AgentConfig, key: PRNGKeyArray):
         ka, kc = jax.random.split(key)
-        mlp = lambda out, k: eqx.nn.MLP(cfg.obs_size, out, cfg.hidden, cfg.depth,  # noqa: E731
-                                        activation=jnp.tanh, key=k, dtype=DTYPE)
+        mlp = lambda out, k: eqx.nn.MLP(
+            cfg.obs_size,
+            out,
+            cfg.hidden,
+            cfg.depth,  # noqa: E731
+            activation=jnp.tanh,
+            key=k,
+            dtype=DTYPE,
+        )
         actor = mlp(cfg.num_actions, ka)
         last = actor.layers[-1]
         # Small last layer, bias at the initial mean: the first policy holds F_PT.
-        actor = eqx.tree_at(lambda m: (m.layers[-1].weight, m.layers[-1].bias), actor,
-                            (last.weight * 0.01, jnp.full(cfg.num_actions, cfg.init_mean, DTYPE)))
+        actor = eqx.tree_at(
+            lambda m: (m.layers[-1].weight, m.layers[-1].bias),
+            actor,
+            (last.weight * 0.01, jnp.full(cfg.num_actions, cfg.init_mean, DTYPE)),
+        )
         self.actor = actor
         self.critic = mlp("scalar", kc)
         self.log_std = jnp.full(cfg.num_actions, jnp.log(cfg.init_std), DTYPE)
@@ -81,7 +91,11 @@ class ActorCritic(eqx.Module):
     def act(self, obs, key=None):
         """Activation a in [0, 1]^4: the mean (key None) or a sample."""
         mean, _, log_std = self(obs)
-        raw = mean if key is None else mean + jnp.exp(log_std) * jax.random.normal(key, mean.shape, DTYPE)
+        raw = (
+            mean
+            if key is None
+            else mean + jnp.exp(log_std) * jax.random.normal(key, mean.shape, DTYPE)
+        )
         return jnp.clip(raw.astype(jnp.float64), 0.0, 1.0)
 
 

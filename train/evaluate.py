@@ -15,13 +15,18 @@ from __future__ import annotations
 import jax
 import numpy as np
 
-from jaxphal import envs
 from jaxphal.envs import policies
 from jaxphal.files import write_atomic
 
 
-def evaluate(env, params, agents: dict, episodes: int = 16, seed: int = 0,
-             baselines=("pd_cns", "zero", "random", "pretension")) -> dict:
+def evaluate(
+    env,
+    params,
+    agents: dict,
+    episodes: int = 16,
+    seed: int = 0,
+    baselines=("pd_cns", "zero", "random", "pretension"),
+) -> dict:
     """{policy name: {return_mean, return_std, tip_error_mm, terminated, episodes}}."""
     pols = dict(agents)
     pols.update({name: policies.BASELINES[name]() for name in baselines})
@@ -31,7 +36,8 @@ def evaluate(env, params, agents: dict, episodes: int = 16, seed: int = 0,
         res = policies.rollout(env, pol, params, key, episodes)
         ret = np.asarray(res["return"])
         rows[name] = {
-            "return_mean": float(ret.mean()), "return_std": float(ret.std()),
+            "return_mean": float(ret.mean()),
+            "return_std": float(ret.std()),
             "tip_error_mm": float(np.asarray(res["mean_tip_error_mm"]).mean()),
             "terminated": float(np.asarray(res["terminated"]).mean()),
             "episodes": episodes,
@@ -43,8 +49,10 @@ def print_table(rows: dict, title: str) -> None:
     print(f"\n== {title}")
     print(f"{'policy':12s} {'return':>18s} {'tip error [mm]':>15s} {'terminated':>11s}")
     for name, r in rows.items():
-        print(f"{name:12s} {r['return_mean']:10.2f} ± {r['return_std']:6.2f} "
-              f"{r['tip_error_mm']:15.3f} {r['terminated']:10.0%}")
+        print(
+            f"{name:12s} {r['return_mean']:10.2f} ± {r['return_std']:6.2f} "
+            f"{r['tip_error_mm']:15.3f} {r['terminated']:10.0%}"
+        )
 
 
 def learning_curve(history, path, title="PPO", baselines: dict | None = None) -> None:
@@ -60,8 +68,8 @@ def learning_curve(history, path, title="PPO", baselines: dict | None = None) ->
     if ok.sum() > 5:  # running median: one terminated episode outweighs hundreds of steps
         k = max(1, ok.sum() // 30)
         r = ret[ok]
-        smooth = np.array([np.median(r[i - k + 1:i + 1]) for i in range(k - 1, len(r))])
-        ax.plot(steps[ok][k - 1:] / 1e6, smooth, color="C0", lw=2, label=f"PPO (median of {k})")
+        smooth = np.array([np.median(r[i - k + 1 : i + 1]) for i in range(k - 1, len(r))])
+        ax.plot(steps[ok][k - 1 :] / 1e6, smooth, color="C0", lw=2, label=f"PPO (median of {k})")
     for i, (name, value) in enumerate((baselines or {}).items()):
         ax.axhline(value, ls="--", color=f"C{i + 1}", lw=1, label=name)
     ax.set_xlabel("env steps [millions]")

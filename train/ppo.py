@@ -29,7 +29,6 @@ from pathlib import Path
 import equinox as eqx
 import jax
 import jax.numpy as jnp
-import numpy as np
 import optax
 
 from jaxphal import envs
@@ -68,8 +67,16 @@ class PPOConfig:
 
 
 # What `train` writes into its output directory.
-OUTPUTS = ("checkpoint.eqx", "checkpoint.json", "optimizer.eqx", "best.eqx", "best.json",
-           "metrics.csv", "learning_curve.png", "eval.json")
+OUTPUTS = (
+    "checkpoint.eqx",
+    "checkpoint.json",
+    "optimizer.eqx",
+    "best.eqx",
+    "best.json",
+    "metrics.csv",
+    "learning_curve.png",
+    "eval.json",
+)
 
 
 class Carry(eqx.Module):
@@ -105,15 +112,24 @@ def make(cfg: PPOConfig, env=None, params=None):
             logp = _agent.log_prob(mean, log_std, raw)
             action = jnp.clip(raw.astype(jnp.float64), 0.0, 1.0)
             obs, state, reward, term, trunc, info = jax.vmap(env.step, (0, 0, 0, None))(
-                jax.random.split(k_env, cfg.num_envs), c.state, action, params)
+                jax.random.split(k_env, cfg.num_envs), c.state, action, params
+            )
             final_value = jax.vmap(model)(info["final_observation"])[1].astype(jnp.float64)
             value = value.astype(jnp.float64)
             ep_return = c.ep_return + reward
             done = term | trunc
-            out = dict(obs=c.obs, raw=raw, logp=logp, value=value, reward=jnp.maximum(reward * scale, cfg.reward_floor),
-                       term=term, done=done, final_value=final_value,
-                       finished=jnp.where(done, ep_return, jnp.nan),
-                       error=info["tip_error_mm"])
+            out = dict(
+                obs=c.obs,
+                raw=raw,
+                logp=logp,
+                value=value,
+                reward=jnp.maximum(reward * scale, cfg.reward_floor),
+                term=term,
+                done=done,
+                final_value=final_value,
+                finished=jnp.where(done, ep_return, jnp.nan),
+                error=info["tip_error_mm"],
+            )
             return Carry(obs, state, jnp.where(done, 0.0, ep_return)), out
 
         return jax.lax.scan(body, carry, jax.random.split(key, cfg.rollout))
@@ -122,7 +138,9 @@ def make(cfg: PPOConfig, env=None, params=None):
         # Bootstrap: next value is the next obs's, or the final obs's when truncated,
         # or 0 when terminated.
         next_value = jnp.concatenate([traj["value"][1:], last_value[None]])
-        next_value = jnp.where(traj["done"], jnp.where(traj["term"], 0.0, traj["final_value"]), next_value)
+        next_value = jnp.where(
+            traj["done"], jnp.where(traj["term"], 0.0, traj["final_value"]), next_value
+        )
         delta = traj["reward"] + cfg.gamma * next_value - traj["value"]
 
         def back(gae, x):
@@ -149,9 +167,15 @@ def make(cfg: PPOConfig, env=None, params=None):
         carry, traj = rollout(model, carry, k_roll)
         last_value = jax.vmap(model)(carry.obs)[1].astype(jnp.float64)
         adv, ret = advantages(traj, last_value)
-        flat = {k: v.reshape(batch, *v.shape[2:]) for k, v in
-                dict(obs=traj["obs"], raw=traj["raw"], logp=traj["logp"], adv=adv, ret=ret).items()}
-        flat = jax.tree_util.tree_map(lambda x: x.astype(_agent.DTYPE) if x.dtype == jnp.float64 else x, flat)
+        flat = {
+            k: v.reshape(batch, *v.shape[2:])
+            for k, v in dict(
+                obs=traj["obs"], raw=traj["raw"], logp=traj["logp"], adv=adv, ret=ret
+            ).items()
+        }
+        flat = jax.tree_util.tree_map(
+            lambda x: x.astype(_agent.DTYPE) if x.dtype == jnp.float64 else x, flat
+        )
 
         dynamic, static = eqx.partition(model, eqx.is_array)
 
@@ -163,35 +187,47 @@ def make(cfg: PPOConfig, env=None, params=None):
                 m = eqx.combine(d, static)
                 b = {key_: v[idx] for key_, v in flat.items()}
                 (loss, (pg, vf)), grads = eqx.filter_value_and_grad(loss_fn, has_aux=True)(m, b)
-                grads = eqx.tree_at(lambda g: g.norm, grads, replace_fn=lambda n: jax.tree_util.tree_map(jnp.zeros_like, n))
-                grads = eqx.tree_at(lambda g: (g.actor, g.critic), grads,
-                                    (_clip(grads.actor, cfg.max_grad_norm),
-                                     _clip(grads.critic, cfg.max_grad_norm)))
+                grads = eqx.tree_at(
+                    lambda g: g.norm,
+                    grads,
+                    replace_fn=lambda n: jax.tree_util.tree_map(jnp.zeros_like, n),
+                )
+                grads = eqx.tree_at(
+                    lambda g: (g.actor, g.critic),
+                    grads,
+                    (_clip(grads.actor, cfg.max_grad_norm), _clip(grads.critic, cfg.max_grad_norm)),
+                )
                 updates, o = opt.update(grads, o, eqx.filter(m, eqx.is_inexact_array))
                 return (eqx.filter(eqx.apply_updates(m, updates), eqx.is_array), o), (pg, vf)
 
             return jax.lax.scan(minibatch, c, perm.reshape(cfg.minibatches, mb))
 
         (dynamic, opt_state), (pg, vf) = jax.lax.scan(
-            epoch, (dynamic, opt_state), jax.random.split(k_perm, cfg.epochs))
+            epoch, (dynamic, opt_state), jax.random.split(k_perm, cfg.epochs)
+        )
         model = eqx.combine(dynamic, static)
         # Update the observation normaliser after the gradient steps (frozen in them).
-        model = eqx.tree_at(lambda m: m.norm, model, model.norm.update(flat["obs"].astype(jnp.float64)))
+        model = eqx.tree_at(
+            lambda m: m.norm, model, model.norm.update(flat["obs"].astype(jnp.float64))
+        )
         finished = traj["finished"]
         stats = dict(
             episodes=jnp.sum(jnp.isfinite(finished)),
             return_sum=jnp.nansum(finished),
             terminated=jnp.sum(traj["term"]),
             tip_error_mm=jnp.nanmean(traj["error"]),
-            pg_loss=pg.mean(), vf_loss=vf.mean(), std=jnp.exp(model.log_std).mean(),
+            pg_loss=pg.mean(),
+            vf_loss=vf.mean(),
+            std=jnp.exp(model.log_std).mean(),
         )
         return model, opt_state, carry, stats
 
     return env, params, acfg, init, iteration
 
 
-def train(cfg: PPOConfig, out: Path, *, resume=False, checkpoint_every=50, progress=True,
-          eval_episodes=16) -> dict:
+def train(
+    cfg: PPOConfig, out: Path, *, resume=False, checkpoint_every=50, progress=True, eval_episodes=16
+) -> dict:
     """Run PPO for `cfg`; returns the metrics history, the final model and the best one
     (`best`, the last when `select_every` is 0), and with `eval_episodes` the best's
     evaluation (`eval`)."""
@@ -205,8 +241,13 @@ def train(cfg: PPOConfig, out: Path, *, resume=False, checkpoint_every=50, progr
     ckpt, best_path = out / "checkpoint.eqx", out / "best.eqx"
     best_return = -float("inf")
     select_key = jax.random.PRNGKey(cfg.seed + 1)
-    score = eqx.filter_jit(lambda m: jnp.mean(policies.rollout(
-        env, _agent.as_policy(m), params, select_key, cfg.select_episodes)["return"]))
+    score = eqx.filter_jit(
+        lambda m: jnp.mean(
+            policies.rollout(env, _agent.as_policy(m), params, select_key, cfg.select_episodes)[
+                "return"
+            ]
+        )
+    )
     if not resume:  # a new run: nothing of an earlier one may survive in `out`
         clear_outputs(out, OUTPUTS)
     if resume:
@@ -222,21 +263,39 @@ def train(cfg: PPOConfig, out: Path, *, resume=False, checkpoint_every=50, progr
         best, best_meta = _agent.load(best_path)
         best_return = best_meta["select_return"]
     t0 = time.perf_counter()
-    bar = tqdm(range(start, cfg.iterations), initial=start, total=cfg.iterations,
-               disable=not progress, unit="it", desc=cfg.env)
+    bar = tqdm(
+        range(start, cfg.iterations),
+        initial=start,
+        total=cfg.iterations,
+        disable=not progress,
+        unit="it",
+        desc=cfg.env,
+    )
 
     def meta(i):
-        return {"ppo": dataclasses.asdict(cfg), "agent": dataclasses.asdict(acfg), "iteration": i,
-                "history": history}
+        return {
+            "ppo": dataclasses.asdict(cfg),
+            "agent": dataclasses.asdict(acfg),
+            "iteration": i,
+            "history": history,
+        }
 
     offset = history[-1]["wall_s"] if history and start else 0.0  # time before a resume
     for i in bar:
-        model, opt_state, carry, stats = iteration(model, opt_state, carry, jax.random.fold_in(key, i))
+        model, opt_state, carry, stats = iteration(
+            model, opt_state, carry, jax.random.fold_in(key, i)
+        )
         s = {k: float(v) for k, v in stats.items()}
-        row = {"iteration": i + 1, "env_steps": (i + 1) * cfg.num_envs * cfg.rollout,
-               "wall_s": time.perf_counter() - t0 + offset,
-               "episode_return": s["return_sum"] / s["episodes"] if s["episodes"] else float("nan"),
-               **{k: s[k] for k in ("episodes", "terminated", "tip_error_mm", "pg_loss", "vf_loss", "std")}}
+        row = {
+            "iteration": i + 1,
+            "env_steps": (i + 1) * cfg.num_envs * cfg.rollout,
+            "wall_s": time.perf_counter() - t0 + offset,
+            "episode_return": s["return_sum"] / s["episodes"] if s["episodes"] else float("nan"),
+            **{
+                k: s[k]
+                for k in ("episodes", "terminated", "tip_error_mm", "pg_loss", "vf_loss", "std")
+            },
+        }
         row["select_return"] = float("nan")
         if cfg.select_every and ((i + 1) % cfg.select_every == 0 or i + 1 == cfg.iterations):
             row["select_return"] = float(score(model))
@@ -262,7 +321,9 @@ def train(cfg: PPOConfig, out: Path, *, resume=False, checkpoint_every=50, progr
         write_json(out / "eval.json", rows)
         result["eval"] = rows
         baselines = {k: v["return_mean"] for k, v in rows.items() if k != "ppo"}
-    learning_curve(history, out / "learning_curve.png", title=f"PPO on {cfg.env}", baselines=baselines)
+    learning_curve(
+        history, out / "learning_curve.png", title=f"PPO on {cfg.env}", baselines=baselines
+    )
     return result
 
 
