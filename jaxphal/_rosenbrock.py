@@ -12,9 +12,8 @@ solution). Order 4, L-stable, stiffly accurate; one Jacobian (J and f_t from
 `jax.linearize`, applied to the unit vectors), one LU factorisation per step and no
 Newton iterations, so a vmapped step is a fixed sequence of array operations with no
 member waiting on another's iterations.
-Dense output: cubic Hermite from y and f at both ends (one more evaluation of f per
-step). Rodas4's own interpolant (built from the stages) loses its accuracy on very stiff
-components; the Hermite cubic only uses values on the smooth solution.
+Dense output: RODAS's own interpolant of order 3, built from the stages
+(`RodasInterpolation`).
 """
 
 from __future__ import annotations
@@ -42,6 +41,24 @@ _A = [  # a_ij, j < i (stage 6 adds k5 to stage 5's argument: a_6j = a_5j, a_65 
     [1.221224509226641, 6.019134481288629, 12.53708332932087, -0.6878860361058950],
     [1.221224509226641, 6.019134481288629, 12.53708332932087, -0.6878860361058950, 1.0],
 ]
+_H = np.array(
+    [  # dense output: c2 = sum_j H[0, j] k_j, c3 = sum_j H[1, j] k_j (RODAS's D2j, D3j)
+        [
+            10.12623508344586,
+            -7.487995877610167,
+            -34.80091861555747,
+            -7.992771707568823,
+            1.025137723295662,
+        ],
+        [
+            -0.6762803392801253,
+            6.087714651680015,
+            16.43084320892478,
+            24.76722511418386,
+            -6.594389125716872,
+        ],
+    ]
+)
 _CC = [  # C_ij, j < i
     [],
     [-5.6688],
@@ -65,6 +82,30 @@ def _after(x, dep):
     return x + 0.0 * dep
 
 
+class RodasInterpolation(dfx.AbstractLocalInterpolation):
+    """RODAS's dense output over a step [t0, t1], order 3 and built from the stages:
+    y(t0 + s h) = (1 - s) y0 + s (y1 + (1 - s) (c2 + s c3)) (Hairer & Wanner, Sec.
+    IV.7). Unlike a cubic Hermite it needs no f(y1), whose stiff components (the SE
+    springs, ~6 us) magnify the step's rounding: the Hermite cubic put the interpolated
+    F_SE up to 1.3% of max F_CF off F_CF in circumduction (measured), this one 1.7e-4, as
+    Kvaerno5 or steps clipped to the save grid do, at the same step count and one field
+    evaluation per step fewer."""
+
+    t0: float
+    t1: float
+    y0: jax.Array
+    y1: jax.Array
+    c2: jax.Array
+    c3: jax.Array
+
+    def evaluate(self, t0, t1=None, left=True):
+        del left
+        if t1 is not None:
+            return self.evaluate(t1) - self.evaluate(t0)
+        s = (t0 - self.t0) / (self.t1 - self.t0)
+        return (1 - s) * self.y0 + s * (self.y1 + (1 - s) * (self.c2 + s * self.c3))
+
+
 class Rodas4(dfx.AbstractAdaptiveSolver):
     """Rodas4 for an `ODETerm` whose state is a 1-D array (see the module docstring).
 
@@ -84,7 +125,7 @@ class Rodas4(dfx.AbstractAdaptiveSolver):
     """
 
     term_structure: ClassVar = dfx.ODETerm
-    interpolation_cls: ClassVar = dfx.ThirdOrderHermitePolynomialInterpolation
+    interpolation_cls: ClassVar = RodasInterpolation
     batching: str = eqx.field(static=True, default="vmap")
     blocks: tuple[int, ...] = eqx.field(static=True, default=())
     block_field: Callable | None = eqx.field(static=True, default=None)
@@ -176,8 +217,8 @@ class Rodas4(dfx.AbstractAdaptiveSolver):
         # rejected step with an infinite error, so the controller shrinks the step.
         y1 = jnp.where(ok, y1, y0)
         y_error = jnp.where(ok, y_error, jnp.inf)
-        f1 = jnp.where(ok, f(t1, y1), f0)
-        dense = dict(y0=y0, y1=y1, k0=h * f0, k1=h * f1)
+        c2, c3 = (jnp.where(ok, sum(w * k for w, k in zip(row, ks)), 0.0) for row in _H)
+        dense = dict(y0=y0, y1=y1, c2=c2, c3=c3)
         return y1, y_error, dense, None, dfx.RESULTS.successful
 
     def func(self, terms, t0, y0, args):
