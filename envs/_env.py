@@ -29,6 +29,7 @@ from jaxtyping import Array, Float, Int, PRNGKeyArray
 import jaxphal
 from jaxphal import Params
 from jaxphal import plant as phys
+from jaxphal.cache import compiled
 
 from . import _tasks as tasks
 
@@ -80,19 +81,32 @@ def _default_physics(config: str) -> Params:
     return jaxphal.load_config(config).params
 
 
-@eqx.filter_jit
 def settle(physics: Params, f_pt, dt=0.01, seconds: float = 10.0, n_sub: int = 2) -> phys.Plant:
     """The pre-tension equilibrium: from rest with F_CF = F_PT on every MTU for
     `seconds` (docs/model.md Sec. 8: the PE elements settle in ~6 s), with the env's own
     integrator so it is a fixed point of the discrete dynamics. Run once per physics
-    (the default params cache it), never per reset."""
-    f = jnp.full(physics.n_mtu, f_pt)
+    (the default params cache it), never per reset; compiled once per `dt`, `seconds`
+    and `n_sub` through jaxphal's cache of compiled programs."""
+    static = (float(dt), float(seconds), int(n_sub))
+    fn = _settle_fn(*static)
+    args = (physics, jnp.asarray(f_pt, jnp.float64))
+    if any(isinstance(x, jax.core.Tracer) for x in jax.tree_util.tree_leaves(args)):
+        return fn(*args)
+    return compiled("env_settle", fn, args, static=static)(*args)
 
-    def body(y, _):
-        return phys.advance(y, f, physics, dt, n_sub), None
 
-    y, _ = jax.lax.scan(body, phys.rest(physics), None, length=int(round(seconds / dt)))
-    return y
+@functools.cache
+def _settle_fn(dt: float, seconds: float, n_sub: int):
+    def run(physics, f_pt):
+        f = jnp.full(physics.n_mtu, f_pt)
+
+        def body(y, _):
+            return phys.advance(y, f, physics, dt, n_sub), None
+
+        y, _ = jax.lax.scan(body, phys.rest(physics), None, length=int(round(seconds / dt)))
+        return y
+
+    return jax.jit(run)
 
 
 @dataclasses.dataclass(frozen=True)
