@@ -362,30 +362,40 @@ def _split(n):
 _GRID_ADJUST = dict(left=0.08, right=0.98, bottom=0.08, top=0.91, wspace=0.24, hspace=0.2)
 
 
-def mtc_se(traj, path: Path) -> None:
-    """Figs. 9 / 15 / 20: MTC forces, SE extensions and SE forces (MTUs in two columns)."""
-    n = traj.q_se.shape[1]
-    fig, axes = _figure((11, 7.5), 3, 2, sharex=True, adjust=_GRID_ADJUST)
-    rows = [(traj.f_cf, "F_CF [N]"), (traj.q_se * 1e6, "q_SE [um]"), (traj.f_se, "F_SE [N]")]
-    for col, mtus in enumerate(_split(n)):
+def _mtu_columns(traj, path: Path, rows, size, adjust, title: str) -> None:
+    """One row per quantity, the MTUs split over two columns."""
+    fig, axes = _figure(size, len(rows), 2, sharex=True, adjust=adjust)
+    for col, mtus in enumerate(_split(traj.q_se.shape[1])):
         _per_mtu(axes[:, col], traj.t, rows, mtus)
         axes[-1, col].set_xlabel("t [s]")
-    fig.suptitle("MTC forces, SE extensions, SE forces on the phalange")
+    fig.suptitle(title)
     _save(fig, path)
+
+
+def mtc_se(traj, path: Path) -> None:
+    """Figs. 9 / 15 / 20: MTC forces, SE extensions and SE forces (MTUs in two columns)."""
+    rows = [(traj.f_cf, "F_CF [N]"), (traj.q_se * 1e6, "q_SE [um]"), (traj.f_se, "F_SE [N]")]
+    _mtu_columns(
+        traj,
+        path,
+        rows,
+        (11, 7.5),
+        _GRID_ADJUST,
+        "MTC forces, SE extensions, SE forces on the phalange",
+    )
 
 
 def pe(traj, path: Path) -> None:
     """Figs. 10 / 16 / 21: PE extensions and PE forces."""
-    n = traj.q_se.shape[1]
-    fig, axes = _figure(
-        (11, 5.5), 2, 2, sharex=True, adjust=dict(_GRID_ADJUST, bottom=0.1, top=0.89)
-    )
     rows = [(traj.q_pe * MM, "q_PE [mm]"), (traj.f_pe, "F_PE [N]")]
-    for col, mtus in enumerate(_split(n)):
-        _per_mtu(axes[:, col], traj.t, rows, mtus)
-        axes[-1, col].set_xlabel("t [s]")
-    fig.suptitle("PE extensions and forces")
-    _save(fig, path)
+    _mtu_columns(
+        traj,
+        path,
+        rows,
+        (11, 5.5),
+        dict(_GRID_ADJUST, bottom=0.1, top=0.89),
+        "PE extensions and forces",
+    )
 
 
 def energy(traj, path: Path) -> None:
