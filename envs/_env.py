@@ -171,6 +171,11 @@ class PhalangeEnv:
     def obs_size(self) -> int:
         return OBS_SIZE
 
+    @staticmethod
+    def num_steps(params: EnvParams) -> Int[Array, ""]:
+        """Control intervals per episode, round(horizon / dt) (at least 1), traced."""
+        return jnp.maximum(jnp.round(params.horizon / params.dt), 1.0).astype(jnp.int32)
+
     # ------------------------------------------------------------------ API
     def reset(self, key: PRNGKeyArray, params: EnvParams) -> tuple[Array, EnvState]:
         """First observation and state of a new episode (task sampled from `key`)."""
@@ -208,12 +213,15 @@ class PhalangeEnv:
         a = jnp.clip(jnp.asarray(action, jnp.float64), 0.0, 1.0)
         plant = phys.advance(state.plant, params.f_max * a, params.physics, params.dt, self.n_sub)
         # (A non-finite action gives a non-finite plant: terminated, "non_finite".)
-        t = state.t + params.dt
+        # Time is the step count times dt (no drift from summing dt), and an episode is
+        # truncated after exactly n_steps = round(horizon / dt) steps at any dt.
+        steps = state.steps + 1
+        t = steps.astype(params.dt.dtype) * params.dt
         a = jnp.where(jnp.isfinite(a), a, 0.0)  # what the observation reports
-        new = EnvState(plant, state.task, t, state.steps + 1, a, state.rest_length)
+        new = EnvState(plant, state.task, t, steps, a, state.rest_length)
         reason = self.divergence(new, params)
         terminated = reason > 0
-        truncated = (t >= params.horizon - 1e-9 * params.dt) & ~terminated
+        truncated = (steps >= self.num_steps(params)) & ~terminated
         error_mm = self.tip_error(new, params) * 1e3
         # A diverged plant is kept as it was, so nothing non-finite leaks out.
         new = jax.tree_util.tree_map(

@@ -138,6 +138,72 @@ def test_vector_env_matches_functional_and_autoresets(track):
     assert np.allclose(obs[:, -1], 0.0)  # ... and the new episode's first
 
 
+# (dt, horizon) pairs whose episodes are stepped to the end: round(horizon / dt) steps,
+# including ratios that are not integers (0.3 / 7e-3 = 42.86) and ones where summing dt
+# drifts (0.3 / 1e-3, 1.0 / 1e-3).
+EPISODE_LENGTHS = [(dt, h) for dt in (1e-3, 3e-3, 7e-3, 0.01) for h in (0.06, 0.3, 1.0)]
+
+
+def _hold_run(track, params, n):
+    """`n` step_env calls holding the pre-tension (no auto-reset): per-step truncated,
+    terminated, steps and t, jitted."""
+    a = jnp.full(4, params.physics.controller.pretension / params.f_max)
+
+    def run(params):
+        _, s = track.reset(jax.random.PRNGKey(0), params)
+
+        def body(s, _):
+            _, s, _, te, tr, info = track.step_env(None, s, a, params)
+            return s, (tr, te, s.steps, info["t"])
+
+        return jax.lax.scan(body, s, None, length=n)[1]
+
+    return run
+
+
+def test_episode_length_is_horizon_over_dt(track):
+    """Truncation counts steps: an episode ends after exactly round(horizon / dt) control
+    intervals at any dt (not one more from rounding in a sum of dt), t = steps * dt, and
+    policies.rollout's default length is the same."""
+    base = track.default_params
+    n_max = max(round(h / dt) for dt, h in EPISODE_LENGTHS) + 3
+    batch = jax.tree_util.tree_map(
+        lambda *x: jnp.stack(x),
+        *[
+            eqx.tree_at(lambda p: (p.dt, p.horizon), base, (jnp.asarray(dt), jnp.asarray(h)))
+            for dt, h in EPISODE_LENGTHS
+        ],
+    )
+    tr, te, steps, t = map(np.asarray, jax.jit(jax.vmap(_hold_run(track, base, n_max)))(batch))
+    assert not te.any()
+    for i, (dt, h) in enumerate(EPISODE_LENGTHS):
+        n = round(h / dt)
+        assert int(np.argmax(tr[i])) + 1 == n, (dt, h, n)  # first truncation: step n
+        assert not tr[i, : n - 1].any()
+        np.testing.assert_array_equal(steps[i], np.arange(1, n_max + 1))
+        np.testing.assert_array_equal(t[i], np.arange(1, n_max + 1) * dt)
+    # policies.rollout steps one horizon by default, round(horizon / dt): the same count.
+    for dt, h in [(1e-3, 0.3), (7e-3, 0.3), (3e-3, 1.0)]:
+        params = eqx.tree_at(lambda p: (p.dt, p.horizon), base, (jnp.asarray(dt), jnp.asarray(h)))
+        res = policies.rollout(track, policies.pretension(), params, jax.random.PRNGKey(1), 2)
+        assert np.asarray(res["length"]).tolist() == [round(h / dt)] * 2
+        assert not np.asarray(res["terminated"]).any()
+        longer = policies.rollout(
+            track, policies.pretension(), params, jax.random.PRNGKey(1), 1, round(h / dt) + 5
+        )
+        assert int(longer["length"][0]) == round(h / dt)  # truncated there, then masked
+
+
+def test_paper_episode_length_at_1ms(track):
+    """The paper's 60 s episode at a 1 ms control interval ends after 60000 steps
+    (summing dt it took 60001), stepped to the end."""
+    params = track.paper_params("flexion", dt=1e-3)
+    tr, te, steps, t = map(np.asarray, jax.jit(_hold_run(track, params, 60_001))(params))
+    assert not te.any()
+    assert int(np.argmax(tr)) + 1 == 60_000 and not tr[:59_999].any()
+    assert float(t[59_999]) == 60.0
+
+
 def test_functional_env_jit_vmap_one_trace(track):
     """Params (physics, dt, weights) are traced: a vmapped batch with per-env values
     and new values afterwards reuse one compilation; a batch runs in one lax.scan."""
