@@ -98,10 +98,3 @@ def bench_env(args) -> dict:
         )
     return rows
 
-
-if __name__ == "__main__":
-    import argparse
-
-    p = argparse.ArgumentParser(prog="python -m envs.bench")
-    p.add_argument("--repeats", type=int, default=3)
-    bench_env(p.parse_args())
