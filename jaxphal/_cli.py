@@ -264,16 +264,14 @@ def cmd_grad(args) -> int:
 
 
 def cmd_tune(args) -> int:
-    import equinox as eqx
-    import jax.numpy as jnp
-
     from ._config import load_config
     from ._grad import Objective, TuningStopped, tune
 
-    config = load_config(args.config, args.set)
-    if args.knots:
-        zeros = jnp.zeros((args.knots, 3))
-        config = eqx.tree_at(lambda c: c.params.command.offsets, config, zeros)
+    if args.knots < 0:
+        raise CLIError(f"--knots: must be >= 0, got {args.knots}")
+    # K zero knots as a config value, so they get its checks (t_start < t_end with knots).
+    knots = [f"command.offsets={[[0.0, 0.0, 0.0]] * args.knots}"] if args.knots else []
+    config = load_config(args.config, [*args.set, *knots])
     wrt = _wrt(args.wrt)
     if "command.offsets" in wrt and config.params.command.offsets.shape[0] == 0:
         raise CLIError("command.offsets: the config has no knots; add --knots K (e.g. 8)")

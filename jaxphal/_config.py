@@ -17,6 +17,7 @@ from importlib import resources
 from typing import Any
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -36,9 +37,16 @@ class Spec:
     check: str = ""  # "" | ">0" | ">=0"
     choices: tuple = ()
     default: Any = None  # None: required
+    limit: float | None = None  # |value| <= limit (an upper bound where check is ">0")
+    limit_text: str = ""  # how messages name the limit, e.g. "pi/2"
 
 
 _RR = ("flexion", "adduction")  # rest-to-rest kinds
+_MAX_RTOL, _MAX_ATOL, _MAX_STEPS = 1e-2, 1e-3, 1_000_000
+# Saved output: a `Trajectory` holds 195 float64 per saved sample with the energy ledger
+# (157 without; measured with `jax.tree_util.tree_leaves`): ~200 as a round figure.
+_SAMPLE_BYTES = 200 * 8
+_MAX_SAVE_BYTES = 2 * 2**30
 SCHEMA: dict[str, dict[str, Spec]] = {
     "phalange": {
         "length": Spec("float", "m", "length l", ">0"),
@@ -58,7 +66,8 @@ SCHEMA: dict[str, dict[str, Spec]] = {
     "controller": {
         "kp": Spec("float", "N/m", "MTC proportional gain K_P", ">=0"),
         "rd": Spec("float", "N s/m", "MTC derivative gain R_D", ">=0"),
-        "pretension": Spec("float", "N", "pre-tension F_PT", ">=0"),
+        # > 0: F_PT normalises `slack_penalty` (NaN at 0).
+        "pretension": Spec("float", "N", "pre-tension F_PT", ">0"),
     },
     "mtu": {
         "kse": Spec("float", "N/m", "series-elastic stiffness K_SE", ">0"),
@@ -73,7 +82,14 @@ SCHEMA: dict[str, dict[str, Spec]] = {
     "trajectory": {
         "kind": Spec("choice", "", "desired motion", choices=KINDS),
         "t_start": Spec("float", "s", "start of the motion", ">=0"),
-        "amplitude": Spec("float", "rad", "rest-to-rest angle theta_f", choices=_RR),
+        "amplitude": Spec(
+            "float",
+            "rad",
+            "rest-to-rest angle theta_f",
+            choices=_RR,
+            limit=math.pi / 2,  # the joint's range
+            limit_text="pi/2 rad (the joint's range)",
+        ),
         "rise": Spec("float", "s", "duration of the outward motion", ">0", choices=_RR),
         "dwell": Spec("float", "s", "hold at the amplitude", ">=0", choices=_RR),
         "fall": Spec("float", "s", "duration of the return", ">0", choices=_RR),
@@ -124,9 +140,33 @@ SCHEMA: dict[str, dict[str, Spec]] = {
             default="newton",
             choices=("newton", "chord", "chord-step"),
         ),
-        "rtol": Spec("float", "-", "relative tolerance", ">0"),
-        "atol": Spec("float", "SI", "absolute tolerance", ">0"),
-        "max_steps": Spec("int", "-", "maximum number of solver steps", ">0"),
+        # Tolerances are capped: looser ones give `ok` results that are silently wrong
+        # (rtol = 10, atol = 1 was reported `ok` with twice the tip error).
+        "rtol": Spec(
+            "float",
+            "-",
+            "relative tolerance (<= 1e-2: looser gives wrong results reported ok)",
+            ">0",
+            limit=_MAX_RTOL,
+            limit_text="0.01 (looser gives wrong results reported ok)",
+        ),
+        "atol": Spec(
+            "float",
+            "SI",
+            "absolute tolerance (<= 1e-3: looser gives wrong results reported ok)",
+            ">0",
+            limit=_MAX_ATOL,
+            limit_text="0.001 (looser gives wrong results reported ok)",
+        ),
+        # A ceiling, so that a stuck solve stops.
+        "max_steps": Spec(
+            "int",
+            "-",
+            "maximum number of solver steps (<= 1000000)",
+            ">0",
+            limit=_MAX_STEPS,
+            limit_text="1000000 (a ceiling, so that a stuck solve stops)",
+        ),
         "pcoeff": Spec("float", "-", "PID controller proportional coefficient", ">=0", default=0.3),
         "icoeff": Spec("float", "-", "PID controller integral coefficient", ">0", default=0.3),
     },
@@ -136,16 +176,26 @@ _PATH_FILLER = {"amplitude": 0.0, "rise": 1.0, "dwell": 0.0, "fall": 1.0, "radiu
 _MIN_TENDON = 1e-9  # [m] an origin closer than this to its insertion is degenerate
 
 
+def _bounds(key: str, v: float | int, spec: Spec) -> None:
+    if spec.check == ">0" and not v > 0:
+        raise ConfigError(f"{key}: must be > 0, got {v}")
+    if spec.check == ">=0" and not v >= 0:
+        raise ConfigError(f"{key}: must be >= 0, got {v}")
+    if spec.limit is not None and not abs(v) <= spec.limit:
+        limit = spec.limit_text or f"{spec.limit:g}"
+        bound = f"<= {limit}" if spec.check else f"within +-{limit}"
+        raise ConfigError(f"{key}: must be {bound}, got {v}")
+
+
 def _number(key: str, v: Any, spec: Spec) -> float:
+    """The per-value check of a number against its `Spec` (every path: TOML, --set,
+    --grid, `sweep`, `set_param`); one-line message naming the key, value and range."""
     if isinstance(v, bool) or not isinstance(v, int | float):
         raise ConfigError(f"{key}: expected a number, got {type(v).__name__} {v!r}")
     v = float(v)
     if not math.isfinite(v):
         raise ConfigError(f"{key}: must be finite, got {v}")
-    if spec.check == ">0" and not v > 0:
-        raise ConfigError(f"{key}: must be > 0, got {v}")
-    if spec.check == ">=0" and not v >= 0:
-        raise ConfigError(f"{key}: must be >= 0, got {v}")
+    _bounds(key, v, spec)
     return v
 
 
@@ -167,8 +217,7 @@ def _value(key: str, v: Any, spec: Spec) -> Any:
     if spec.kind == "int":
         if isinstance(v, bool) or not isinstance(v, int):
             raise ConfigError(f"{key}: expected an integer, got {type(v).__name__} {v!r}")
-        if spec.check == ">0" and v <= 0:
-            raise ConfigError(f"{key}: must be > 0, got {v}")
+        _bounds(key, v, spec)
         return v
     if spec.kind == "bool":
         if not isinstance(v, bool):
@@ -234,10 +283,22 @@ def _cross_checks(c: dict) -> None:
         raise ConfigError(
             f"sim.save_dt: must be <= sim.t_end = {sim['t_end']}, got {sim['save_dt']}"
         )
+    n_save = sim["t_end"] / sim["save_dt"] + 1
+    if n_save * _SAMPLE_BYTES > _MAX_SAVE_BYTES:
+        raise ConfigError(
+            f"sim.save_dt: {n_save:.1e} saved samples would take "
+            f"~{n_save * _SAMPLE_BYTES / 1e9:.3g} GB (limit 2 GiB); raise save_dt or lower t_end"
+        )
     ratio = sim["t_end"] / sim["save_dt"]
     if abs(ratio - round(ratio)) > 1e-9 * ratio:
         raise ConfigError(
             f"sim.save_dt: must divide sim.t_end = {sim['t_end']} evenly, got {sim['save_dt']}"
+        )
+    t_start = c["trajectory"]["t_start"]
+    if c["command"]["offsets"] and not t_start < sim["t_end"]:
+        raise ConfigError(
+            f"trajectory.t_start: must be < sim.t_end = {sim['t_end']} when command.offsets "
+            f"has knots (they span t_start to t_end), got {t_start}"
         )
 
 
@@ -466,6 +527,63 @@ def _parse(params: Params, name: str):
     return get, idx
 
 
+def _spec(name: str) -> Spec:
+    """The `Spec` of a traced path; an indexed one ('joint.kr[0]') gets its leaf's."""
+    m = _INDEXED.match(name)
+    if not m:
+        raise ConfigError(f"{name}: expected section.key or section.key[i]")
+    _getter(m["path"])  # a ConfigError unless it is a traced parameter
+    section, key = m["path"].split(".")
+    return SCHEMA[section][key]
+
+
+def check_value(name: str, value) -> None:
+    """Raise a `ConfigError` unless every number of `value` is allowed at the traced path
+    `name` ('controller.kp', 'joint.kr[0]'): `_number`, the check TOML and --set values
+    get, applied to each entry (named 'joint.kr[1]' where `value` is an array). JAX
+    tracers (values under jit, grad or vmap) cannot be checked and pass unchecked."""
+    spec = _spec(name)
+    if isinstance(value, jax.core.Tracer):
+        return
+    a = np.asarray(value)
+    if a.dtype.kind not in "iuf":
+        raise ConfigError(f"{name}: expected a number, got {a.dtype} {value!r}")
+    a = a.astype(float)
+    if a.ndim == 0:
+        _number(name, float(a), spec)
+        return
+    for idx in np.ndindex(a.shape):
+        _number(f"{name}[{','.join(map(str, idx))}]", float(a[idx]), spec)
+
+
+def check_values(config: Config, name: str, values) -> None:
+    """`check_value` for each of `values` at `name`, then the cross checks of `validate`
+    on `config` with that value in place (e.g. trajectory.t_start < sim.t_end with
+    knots): what a sweep runs on every grid value before anything compiles."""
+    values = list(dict.fromkeys(np.asarray(values, dtype=float).ravel().tolist()))
+    for v in values:
+        check_value(name, v)
+    m = _INDEXED.match(name)
+    section, key = m["path"].split(".")
+    raw = to_dict(config)
+    if key not in raw[section]:  # a trajectory value that this kind does not use
+        return
+    idx = tuple(int(i) for i in m["idx"].split(",")) if m["idx"] else ()
+    for v in values:
+        leaf = _placed(raw[section][key], idx, float(v))
+        validate({**raw, section: {**raw[section], key: leaf}})
+
+
+def _placed(leaf, idx: tuple, v: float):
+    """Copy of the nested list `leaf` with entry `idx` set to `v` (all of it if `idx` is
+    empty: a scalar, or every entry of an array broadcast)."""
+    if not idx:
+        return [_placed(x, (), v) for x in leaf] if isinstance(leaf, list) else v
+    out = list(leaf)
+    out[idx[0]] = _placed(out[idx[0]], idx[1:], v)
+    return out
+
+
 def get_param(params: Params, path: str):
     """The traced value named by a dotted config path: 'controller.kp', or one entry of
     an array leaf, 'joint.kr[0]', 'mtu.insertions[1,2]'."""
@@ -475,8 +593,14 @@ def get_param(params: Params, path: str):
 
 def set_param(params: Params, path: str, value) -> Params:
     """`params` with the value at dotted `path` (as for `get_param`) replaced; the leaf
-    keeps its dtype and shape. The one way parameters are set (sweeps, tuning, CLI)."""
+    keeps its dtype and shape. The one way parameters are set (sweeps, tuning, CLI).
+
+    A concrete `value` gets the config's per-value check (`check_value`: a `ConfigError`
+    such as ``mtu.kse: must be > 0, got -100000.0``). A JAX tracer (under jit, grad or
+    vmap) cannot be checked and is set as given: check values before tracing (`sweep`
+    checks its grid first)."""
     get, idx = _parse(params, path)
+    check_value(path, value)
     old = get(params)
     value = jnp.asarray(value, dtype=old.dtype)
     new = old.at[idx].set(value) if idx else jnp.broadcast_to(value, old.shape)

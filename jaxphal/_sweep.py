@@ -31,7 +31,7 @@ import numpy as np
 from jax.sharding import SingleDeviceSharding
 
 from . import _metrics
-from ._config import ConfigError, get_param, set_param, to_dict
+from ._config import ConfigError, check_value, check_values, get_param, set_param, to_dict
 from ._params import Config
 from ._solve import solve, status_name
 from .files import csv_text
@@ -64,8 +64,8 @@ def parse_grid(text: str) -> tuple[str, np.ndarray]:
         values = np.geomspace(start, stop, count) if log else np.linspace(start, stop, count)
     if values.size == 0:
         raise ConfigError(f"--grid {path}: empty range")
-    if not np.isfinite(values).all():
-        raise ConfigError(f"--grid {path}: values must be finite")
+    for v in dict.fromkeys(values.tolist()):  # the config's per-value check, e.g. mtu.kse > 0
+        check_value(path, v)
     return path, values
 
 
@@ -200,6 +200,9 @@ def sweep(
 ) -> SweepResult:
     """Run `config` for every member of `grid` ({dotted path: 1-D values}).
 
+    Every grid value gets the config's checks (`jaxphal._config.check_values`: e.g.
+    ``mtu.kse: must be > 0, got -100000.0``) before anything compiles or is written.
+
     Members are vmapped in chunks of `chunk` per device (default: all members in one
     chunk, rounded up to a multiple of the device count). A member whose solve fails is
     marked in the `status` column; the others complete. With `out`, every finished
@@ -219,6 +222,7 @@ def sweep(
                 f"--grid {name}: {name} has shape {shape}; sweep one entry, "
                 f"e.g. {name}[{','.join('0' * len(shape))}]"
             )
+        check_values(config, name, grid[name])  # every value, as a TOML value is checked
     values = members(grid, zipped)
     n = len(next(iter(values.values())))
     devices = list(jax.devices()) if devices is None else list(devices)
