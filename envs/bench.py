@@ -97,4 +97,3 @@ def bench_env(args) -> dict:
             f"{r['target']:9.0f} {ok}"
         )
     return rows
-
