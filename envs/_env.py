@@ -36,7 +36,14 @@ from . import _tasks as tasks
 # Termination reasons, info["termination_reason"] (0: none).
 REASONS = ("none", "non_finite", "tendon_force", "tendon_slack", "tendon_length", "joint")
 PREVIEW = (0.05, 0.1, 0.2)  # look-ahead of the desired tip in the observation [s]
-OBS_SIZE = 6 + 3 + 3 + 3 + 4 + 4 + 4 + 3 + 3 + 3 * len(PREVIEW) + 4 + 1
+
+
+def _obs_size(n_mtu: int) -> int:
+    """Observation length for `n_mtu` MTUs (per MTU: length, rate, force, last action)."""
+    return 6 + 3 + 3 + 3 + 3 * n_mtu + 3 + 3 + 3 * len(PREVIEW) + n_mtu + 1
+
+
+OBS_SIZE = _obs_size(4)  # the shipped physics configs' (4 MTUs)
 OBS_LIMIT = 100.0
 # Observation scales: every entry is O(1) in normal operation.
 _POS, _VEL, _OMEGA, _LEN, _LEN_RATE = 0.01, 0.05, 2.0, 0.005, 0.02  # m, m/s, rad/s, m, m/s
@@ -153,6 +160,11 @@ class PhalangeEnv:
         unknown = set(overrides) - set(values)
         if unknown:
             raise TypeError(f"make_params: unknown parameter {sorted(unknown)[0]!r}")
+        if physics.n_mtu != self.num_actions:  # the spaces follow the env's config
+            raise ValueError(
+                f"make_params: physics has {physics.n_mtu} MTUs, the env's config "
+                f"{self.config!r} has {self.num_actions} (its num_actions and obs_size)"
+            )
         values.update(overrides)
         ranges = values.pop("ranges")
         plant0 = settle(
@@ -165,11 +177,12 @@ class PhalangeEnv:
     # ------------------------------------------------------------------ spaces
     @property
     def num_actions(self) -> int:
-        return 4
+        """One activation per MTU of the env's physics (`config`)."""
+        return _default_physics(self.config).n_mtu
 
     @property
     def obs_size(self) -> int:
-        return OBS_SIZE
+        return _obs_size(self.num_actions)
 
     @staticmethod
     def num_steps(params: EnvParams) -> Int[Array, ""]:
@@ -271,7 +284,7 @@ class PhalangeEnv:
         return jnp.where(jnp.any(tests), jnp.argmax(tests) + 1, 0).astype(jnp.int32)
 
     def observe(self, state: EnvState, params: EnvParams) -> Float[Array, " obs"]:
-        """Observation (OBS_SIZE,), float64, every block scaled to O(1):
+        """Observation (obs_size,), float64, every block scaled to O(1) (for 4 MTUs):
 
         [0:6]   R[:, 0], R[:, 1] (orientation, 6-D)        [6:9]   omega / 2 rad/s
         [9:12]  (tip - upright tip) / 10 mm               [12:15] tip velocity / 0.05 m/s

@@ -139,9 +139,9 @@ def test_vector_env_matches_functional_and_autoresets(track):
 
 
 # (dt, horizon) pairs whose episodes are stepped to the end: round(horizon / dt) steps,
-# including ratios that are not integers (0.3 / 7e-3 = 42.86) and ones where summing dt
-# drifts (0.3 / 1e-3, 1.0 / 1e-3).
-EPISODE_LENGTHS = [(dt, h) for dt in (1e-3, 3e-3, 7e-3, 0.01) for h in (0.06, 0.3, 1.0)]
+# including ratios that are not integers (0.05 / 7e-3 = 7.14: 7 steps, not 8) and ones
+# where a sum of dt overshoots (1.0 / 3e-3: 333 steps; summing dt gave 334).
+EPISODE_LENGTHS = [(dt, h) for dt in (1e-3, 3e-3, 7e-3, 0.01) for h in (0.05, 0.3, 1.0)]
 
 
 def _hold_run(track, params, n):
@@ -183,15 +183,14 @@ def test_episode_length_is_horizon_over_dt(track):
         np.testing.assert_array_equal(steps[i], np.arange(1, n_max + 1))
         np.testing.assert_array_equal(t[i], np.arange(1, n_max + 1) * dt)
     # policies.rollout steps one horizon by default, round(horizon / dt): the same count.
-    for dt, h in [(1e-3, 0.3), (7e-3, 0.3), (3e-3, 1.0)]:
+    for (dt, h), extra in [((3e-3, 1.0), 0), ((7e-3, 0.05), 5)]:
         params = eqx.tree_at(lambda p: (p.dt, p.horizon), base, (jnp.asarray(dt), jnp.asarray(h)))
-        res = policies.rollout(track, policies.pretension(), params, jax.random.PRNGKey(1), 2)
-        assert np.asarray(res["length"]).tolist() == [round(h / dt)] * 2
-        assert not np.asarray(res["terminated"]).any()
-        longer = policies.rollout(
-            track, policies.pretension(), params, jax.random.PRNGKey(1), 1, round(h / dt) + 5
+        n = round(h / dt)
+        res = policies.rollout(
+            track, policies.pretension(), params, jax.random.PRNGKey(1), 2, n + extra or None
         )
-        assert int(longer["length"][0]) == round(h / dt)  # truncated there, then masked
+        assert res["length"].tolist() == [n] * 2, (dt, h)  # (extra: masked after the end)
+        assert not res["terminated"].any()
 
 
 def test_paper_episode_length_at_1ms(track):
@@ -202,6 +201,27 @@ def test_paper_episode_length_at_1ms(track):
     assert not te.any()
     assert int(np.argmax(tr)) + 1 == 60_000 and not tr[:59_999].any()
     assert float(t[59_999]) == 60.0
+
+
+def test_spaces_follow_the_physics():
+    """num_actions and obs_size are the physics' MTU count and what observe returns; a
+    physics with another MTU count than the env's config is refused."""
+    for cls in envs.ENVS.values():
+        env = cls()
+        params = env.default_params
+        n = params.physics.n_mtu
+        assert env.num_actions == n and env.obs_size == 31 + 4 * n
+        obs, s = env.reset(jax.random.PRNGKey(0), params)
+        assert obs.shape == (env.obs_size,) and s.last_action.shape == (env.num_actions,)
+    assert envs.OBS_SIZE == envs.PhalangeTrack().obs_size
+    physics = envs.PhalangeTrack().default_params.physics
+    three = eqx.tree_at(
+        lambda p: (p.mtu.insertions, p.mtu.origins),
+        physics,
+        (physics.mtu.insertions[:3], physics.mtu.origins[:3]),
+    )
+    with pytest.raises(ValueError, match="3 MTUs"):
+        envs.PhalangeTrack().make_params(three)
 
 
 def test_functional_env_jit_vmap_one_trace(track):
