@@ -44,3 +44,23 @@ def referenced(case: str):
 @pytest.fixture(params=CASES)
 def case(request):
     return request.param
+
+
+def one_line_error(err: str, must_contain: str) -> None:
+    """`err` is one line, `jaxphal: error: ...`, holding `must_contain`, no traceback."""
+    lines = err.strip().splitlines()
+    assert len(lines) == 1, err
+    assert lines[0].startswith("jaxphal: error: ")
+    assert must_contain in lines[0], lines[0]
+    assert "Traceback" not in err
+
+
+@pytest.fixture
+def no_compile(monkeypatch):
+    """Fail the test if anything reaches the sweep's compile step."""
+    from jaxphal import _sweep
+
+    def refuse(*args, **kwargs):
+        raise AssertionError("compiled before the grid was checked")
+
+    monkeypatch.setattr(_sweep, "_compiled", refuse)

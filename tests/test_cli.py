@@ -9,6 +9,7 @@ import pytest
 
 import jaxphal as jp
 from conftest import config_path
+from conftest import one_line_error as _one_line_error
 from jaxphal._cli import main
 
 FLEX = str(config_path("flexion"))
@@ -19,14 +20,6 @@ def _run(capsys, *argv):
     code = main(list(argv))
     err = capsys.readouterr().err
     return code, err
-
-
-def _one_line_error(err: str, must_contain: str):
-    lines = err.strip().splitlines()
-    assert len(lines) == 1, err
-    assert lines[0].startswith("jaxphal: error: ")
-    assert must_contain in lines[0], lines[0]
-    assert "Traceback" not in err
 
 
 BAD_SETS = [

@@ -3,13 +3,13 @@
 a run honest and finite, each refused with a one-line message naming the key."""
 
 import math
-import time
 
 import jax
 import numpy as np
 import pytest
 
 import jaxphal as jp
+from conftest import one_line_error as _one_line
 from jaxphal._cli import main
 from jaxphal._config import ConfigError
 
@@ -20,14 +20,6 @@ KNOTS = {"command.offsets": [[0.0, 0.0, 0.0]] * 2}
 
 def _tiny(**overrides):
     return jp.load_config("flexion_fast", {**TINY, **overrides})
-
-
-def _one_line(err: str, must_contain: str):
-    lines = err.strip().splitlines()
-    assert len(lines) == 1, err
-    assert lines[0].startswith("jaxphal: error: ")
-    assert must_contain in lines[0], lines[0]
-    assert "Traceback" not in err
 
 
 # ------------------------------------------------------------------ the new bounds
@@ -172,13 +164,11 @@ GRID_BAD = [
 
 
 @pytest.mark.parametrize("grid, message", GRID_BAD)
-def test_sweep_refuses_bad_grid_value_before_compiling(grid, message, tmp_path):
+def test_sweep_refuses_bad_grid_value_before_compiling(grid, message, tmp_path, no_compile):
     config = _tiny()
     out = tmp_path / "o"
-    t0 = time.perf_counter()
     with pytest.raises(ConfigError) as e:
         jp.sweep(config, {k: np.array(v) for k, v in grid.items()}, out=out)
-    assert time.perf_counter() - t0 < 5.0  # nothing compiled
     assert str(e.value).startswith(message), str(e.value)
     assert not out.exists()
 
@@ -202,12 +192,12 @@ def test_sweep_applies_the_cross_checks(tmp_path):
         ("joint.kr[1]=-1,1", "joint.kr[1]: must be >= 0, got -1.0"),
     ],
 )
-def test_sweep_cli_refuses_bad_grid_value_before_compiling(capsys, tmp_path, spec, message):
+def test_sweep_cli_refuses_bad_grid_value_before_compiling(
+    capsys, tmp_path, no_compile, spec, message
+):
     out = tmp_path / "o"
     argv = ["sweep", "flexion_fast", "--set", "sim.t_end=1.0", "--grid", spec]
-    t0 = time.perf_counter()
     code = main([*argv, "--out", str(out), "-q", "--no-figures"])
-    assert time.perf_counter() - t0 < 5.0  # nothing compiled
     assert code == 2
     _one_line(capsys.readouterr().err, message)
     assert not out.exists()
