@@ -56,8 +56,9 @@ class EnvParams(eqx.Module):
       used only by the PD CNS baseline); plant0: the settled pre-tension equilibrium
       every episode starts from (see `settle`); dt: control interval [s]; horizon:
       episode length [s]; f_max: activation force at a = 1 [N]; w_effort: effort weight
-      [mm of tip error per unit of sum a_i^2]; error_cap: tip error charged per second of
-      the horizon left when an episode terminates [mm]; limits: divergence thresholds.
+      [mm of tip error per unit of sum a_i^2]; error_cap: the most tip error a step is
+      charged [mm], and with the most effort what a terminated episode is charged per
+      second left (`termination_rate`); limits: divergence thresholds.
     """
 
     physics: Params
@@ -184,6 +185,12 @@ class PhalangeEnv:
     def obs_size(self) -> int:
         return _obs_size(self.num_actions)
 
+    def termination_rate(self, params: EnvParams) -> Float[Array, ""]:
+        """The most a step can cost per second [mm]: the error cap plus the effort weight
+        times the effort at a = 1 on every MTU. A terminated step is charged it for itself
+        and for every step of the horizon left."""
+        return params.error_cap + params.w_effort * params.physics.n_mtu
+
     @staticmethod
     def num_steps(params: EnvParams) -> Int[Array, ""]:
         """Control intervals per episode, round(horizon / dt) (at least 1), traced."""
@@ -243,11 +250,13 @@ class PhalangeEnv:
             new,
         )
         effort = jnp.sum(a**2)
-        step_cost = jnp.where(terminated, params.error_cap, error_mm) + params.w_effort * effort
-        penalty = jnp.where(
-            terminated, params.error_cap * jnp.maximum(params.horizon - t, 0.0), 0.0
-        )
-        reward = -(step_cost * params.dt + penalty)
+        # A step costs at most `termination_rate` (the error capped, a <= 1); a terminated
+        # step is charged that rate for itself and for the rest of the horizon, so ending
+        # an episode never scores better than the worst continuation.
+        rate = self.termination_rate(params)
+        step_cost = jnp.minimum(error_mm, params.error_cap) + params.w_effort * effort
+        left = jnp.maximum(self.num_steps(params) - steps, 0).astype(params.dt.dtype)
+        reward = -params.dt * jnp.where(terminated, rate * (1.0 + left), step_cost)
         info = {
             "tip_error_mm": jnp.where(terminated, jnp.nan, error_mm),
             "effort": effort,

@@ -267,6 +267,10 @@ def validate(raw: Mapping[str, Any]) -> dict[str, dict[str, Any]]:
     return out
 
 
+# Solvers without implicit stages (Rosenbrock, explicit): solver.root_finder does nothing.
+_NO_STAGE_SOLVES = ("rodas4", "tsit5", "dopri5", "dopri8")
+
+
 def _cross_checks(c: dict) -> None:
     ins, org = np.array(c["mtu"]["insertions"]), np.array(c["mtu"]["origins"])
     if ins.shape != org.shape:
@@ -293,6 +297,16 @@ def _cross_checks(c: dict) -> None:
     if abs(ratio - round(ratio)) > 1e-9 * ratio:
         raise ConfigError(
             f"sim.save_dt: must divide sim.t_end = {sim['t_end']} evenly, got {sim['save_dt']}"
+        )
+    so = c["solver"]
+    if (
+        so["name"] in _NO_STAGE_SOLVES
+        and so["root_finder"] != SCHEMA["solver"]["root_finder"].default
+    ):
+        raise ConfigError(
+            f"solver.root_finder: {so['root_finder']!r} does nothing with solver.name = "
+            f'{so["name"]!r} (no stage solves); set solver.root_finder = "newton" (the '
+            "default) or an implicit solver"
         )
     t_start = c["trajectory"]["t_start"]
     if c["command"]["offsets"] and not t_start < sim["t_end"]:

@@ -263,7 +263,8 @@ def bench_sweep(args) -> dict:
     rows = {}
     bump = itertools.count(1)  # every warm sweep gets new values: they never recompile
     for solver in ("kvaerno5", "rodas4"):
-        cfg = load_config(args.config, ["sim.energy=false", f"solver.name={solver}"])
+        chosen = [f"solver.name={solver}"] + ["solver.root_finder=newton"] * (solver == "rodas4")
+        cfg = load_config(args.config, ["sim.energy=false", *chosen])
         timed = {}  # label -> (members, call), timed in rounds below
         for devices in device_sets:
             for n in (64, 256):

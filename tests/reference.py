@@ -203,7 +203,7 @@ class Model:
         _, vd = desired(t, P)[1:]
         vd = vd[e]
         # virtual body
-        pv, hv, Rv, rcv, thv, wv, wbv, vv = self._body(y, 0)
+        _, _, Rv, rcv, thv, wv, wbv, vv = self._body(y, 0)
         tipv, vtipv, armt = self._at(Rv, rcv, wv, vv, np.array([0.0, P.l, 0.0]))
         qd = y[42:45]
         qd_dot = vd - vtipv
@@ -216,34 +216,16 @@ class Model:
         dy[18:21] = wbv
         dy[42:45] = qd_dot
         # real body
-        pr, hr, Rr, rcr, thr, wr, wbr, vr = self._body(y, 21)
+        _, _, Rr, rcr, thr, wr, wbr, vr = self._body(y, 21)
         o = 45
-        qse, qpe, pdm, eps = (y[o + k * n : o + (k + 1) * n] for k in range(4))
-        Fsum = np.zeros_like(pr)
-        Msum = np.zeros_like(pr)
-        for i in range(n):
-            xb = P.P[i]
-            Pi, vPi, armi = self._at(Rr, rcr, wr, vr, xb)
-            Pvi, vPvi, _ = self._at(Rv, rcv, wv, vv, xb)
-            d = P.H[i][e] - Pi
-            dv = P.H[i][e] - Pvi
-            u = d / np.sqrt(np.sum(d * d, axis=0))
-            uv = dv / np.sqrt(np.sum(dv * dv, axis=0))
-            sp = np.sum(u * vPi, axis=0)
-            edot = np.sum(uv * vPvi, axis=0) - sp
-            Fcf = np.maximum(0.0, P.kp * eps[i] + P.rdc * edot + P.fpt)
-            Fse = P.kse * np.maximum(qse[i], 0.0)
-            x = np.minimum(P.b * qpe[i] / P.L0, 30.0)
-            Fpe = P.a * (np.exp(x) - 1.0)
-            qpe_dot = (Fse - Fpe) / P.rde
-            sdm = pdm[i] / P.dm
-            dy[o + i] = sdm - qpe_dot - sp
-            dy[o + n + i] = qpe_dot
-            dy[o + 2 * n + i] = Fcf - Fse
-            dy[o + 3 * n + i] = edot
-            F = Fse * u
-            Fsum = Fsum + F
-            Msum = Msum + _cross(armi, F)
+        mtu = self.mtus(y)
+        dy[o : o + n] = mtu["sdm"] - mtu["qpe_dot"] - mtu["sp"]
+        dy[o + n : o + 2 * n] = mtu["qpe_dot"]
+        dy[o + 2 * n : o + 3 * n] = mtu["f_cf"] - mtu["f_se"]
+        dy[o + 3 * n : o + 4 * n] = mtu["eps_dot"]
+        F = mtu["f_se"][:, None] * mtu["u"]  # (n, 3, ...)
+        Fsum = F.sum(axis=0)
+        Msum = sum(_cross(mtu["arm"][i], F[i]) for i in range(n))
         Ftr, Mtr = self._joint(Rr, rcr, wr, wbr, vr, thr)
         dy[21:24] = Ftr + Fsum + P.m * P.g[e]
         dy[24:27] = Mtr + Msum
@@ -251,6 +233,47 @@ class Model:
         dy[36:39] = vr
         dy[39:42] = wbr
         return dy
+
+    def mtus(self, y):
+        """Per-MTU quantities (leading axis: MTU) of state(s) y: pull directions u, lever
+        arms, real and virtual shortening speeds, forces, q_PE rate, tendon lengths."""
+        P, n = self.P, self.n
+        e = (slice(None),) + (None,) * (y.ndim - 1)
+        _, _, Rv, rcv, _, wv, _, vv = self._body(y, 0)
+        _, _, Rr, rcr, _, wr, _, vr = self._body(y, 21)
+        o = 45
+        qse, qpe, pdm, eps = (y[o + k * n : o + (k + 1) * n] for k in range(4))
+        out = {k: [] for k in ("u", "arm", "sp", "eps_dot", "f_cf", "f_se", "f_pe", "qpe_dot")}
+        out.update(sdm=pdm / P.dm, length=[], virtual_length=[])
+        for i in range(n):
+            xb = P.P[i]
+            Pi, vPi, armi = self._at(Rr, rcr, wr, vr, xb)
+            Pvi, vPvi, _ = self._at(Rv, rcv, wv, vv, xb)
+            d = P.H[i][e] - Pi
+            dv = P.H[i][e] - Pvi
+            length = np.sqrt(np.sum(d * d, axis=0))
+            vlength = np.sqrt(np.sum(dv * dv, axis=0))
+            u, uv = d / length, dv / vlength
+            sp = np.sum(u * vPi, axis=0)
+            edot = np.sum(uv * vPvi, axis=0) - sp
+            Fse = P.kse * np.maximum(qse[i], 0.0)
+            x = np.minimum(P.b * qpe[i] / P.L0, 30.0)
+            Fpe = P.a * (np.exp(x) - 1.0)
+            values = dict(
+                u=u,
+                arm=armi,
+                sp=sp,
+                eps_dot=edot,
+                f_cf=np.maximum(0.0, P.kp * eps[i] + P.rdc * edot + P.fpt),
+                f_se=Fse,
+                f_pe=Fpe,
+                qpe_dot=(Fse - Fpe) / P.rde,
+                length=length,
+                virtual_length=vlength,
+            )
+            for k, v in values.items():
+                out[k].append(v)
+        return {k: np.asarray(v) for k, v in out.items()}
 
     def outputs(self, ts, Y):
         """Named outputs on the grid: COM, tip, extensions, forces."""
@@ -265,8 +288,12 @@ class Model:
         out["q_se"] = Y[o : o + n].T
         out["q_pe"] = Y[o + n : o + 2 * n].T
         out["eps"] = Y[o + 3 * n : o + 4 * n].T
-        out["f_se"] = P.kse * np.maximum(out["q_se"], 0.0)
-        out["f_pe"] = P.a * (np.exp(P.b * out["q_pe"] / P.L0) - 1.0)
+        mtu = self.mtus(Y)
+        for name in ("f_se", "f_pe", "f_cf", "eps_dot"):
+            out[name] = mtu[name].T
+        out["f_de"] = out["f_se"] - out["f_pe"]
+        out["tendon_length"] = mtu["length"].T
+        out["virtual_tendon_length"] = mtu["virtual_length"].T
         return out
 
 

@@ -260,6 +260,21 @@ def test_functional_env_jit_vmap_one_trace(track):
     assert not np.allclose(np.asarray(r1[3]), np.asarray(r2[3]))  # f_max 0.1 vs 0.2
 
 
+def test_worst_continuation_costs_the_termination_rate(track):
+    """A continuing step costs at most the termination rate times dt, and exactly that
+    with the tip error above the cap and every activation at 1 (a constructed case:
+    a cap of 0 mm, so the rate is the effort at a = 1 alone)."""
+    params = eqx.tree_at(lambda p: p.error_cap, track.default_params, jnp.asarray(0.0))
+    _, s = track.reset(jax.random.PRNGKey(0), params)
+    step = jax.jit(track.step_env)
+    rate_dt = float(track.termination_rate(params) * params.dt)
+    for a in (0.0, 0.5, 1.0):
+        _, _, r, term, _, info = step(None, s, jnp.full(4, a), params)
+        assert not bool(term) and float(info["tip_error_mm"]) > 0.0
+        assert float(r) >= -rate_dt * (1 + 1e-12)
+    np.testing.assert_allclose(float(r), -rate_dt, rtol=1e-12)
+
+
 def test_divergence_terminates_with_reason(track):
     params = track.default_params
     obs, s = track.reset(jax.random.PRNGKey(0), params)
@@ -271,9 +286,12 @@ def test_divergence_terminates_with_reason(track):
     assert bool(term) and not bool(trunc)
     assert envs.REASONS[int(info["termination_reason"])] == "non_finite"
     assert np.isfinite(np.asarray(obs2)).all() and np.isfinite(float(r))
-    # Termination is charged the rest of the horizon at the error cap: never cheaper than
-    # the worst continuation.
-    assert float(r) <= -float(params.error_cap) * (float(params.horizon) - float(params.dt))
+    # Termination is charged the worst continuation: the termination rate for this step
+    # and every step of the horizon left.
+    rate = float(track.termination_rate(params))
+    assert rate == float(params.error_cap) + 4 * float(params.w_effort)
+    n = int(track.num_steps(params))
+    np.testing.assert_allclose(float(r), -rate * float(params.dt) * n, rtol=1e-12)
     # A tendon whose free end has flown off (slack beyond max_slack).
     divergence = jax.jit(track.divergence)
     flown = eqx.tree_at(lambda x: x.plant.mtu.q_se, s, s.plant.mtu.q_se.at[2].set(-0.02))

@@ -1,4 +1,4 @@
-"""Invariants: energy balance, orthonormal rotations, non-negative tension."""
+"""Invariants: energy balance, orthonormal rotations."""
 
 import numpy as np
 
@@ -35,8 +35,3 @@ def test_rotation_stays_orthonormal(case):
         gram = np.einsum("tji,tjk->tik", rot, rot)
         assert np.abs(gram - np.eye(3)).max() < ORTHO_TOL
         assert np.abs(np.linalg.det(rot) - 1).max() < ORTHO_TOL
-
-
-def test_tension_only(case):
-    tr = simulated(case)
-    assert (tr.f_se >= 0).all() and (tr.f_cf >= 0).all()

@@ -10,13 +10,19 @@ def _at(traj, t):
     return int(np.searchsorted(traj.t, t - 1e-9))
 
 
+# Largest real-vs-virtual COM gap allowed [mm]: the stiff flexion and adduction gains
+# (K_P = 6.7e3 N/m) hold the real COM within a micrometre of the virtual one over a
+# 10 mm excursion; circumduction's soft K_P = 50 N/m lets it lag by a few hundredths.
+TRACK_TOL_MM = {"flexion": 1e-3, "adduction": 1e-3, "circumduction": 0.1}
+
+
 def test_real_com_tracks_virtual_com(case):
     """Figs. 8, 14, 19: the real COM follows the virtual COM."""
     tr = simulated(case)
     err = np.linalg.norm(tr.real_com - tr.virtual_com, axis=1)
     excursion = np.linalg.norm(tr.virtual_com - tr.virtual_com[0], axis=1).max()
     assert excursion > 5e-3  # the phalange really moves (> 5 mm)
-    assert err.max() < 0.01 * excursion
+    assert err.max() * 1e3 < TRACK_TOL_MM[case], f"{case}: gap {err.max() * 1e3:.3g} mm"
 
 
 def test_se_settles_fast_pe_in_about_6_s(case):

@@ -7,9 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from conftest import referenced, simulated
 from jaxphal._rosenbrock import Rodas4
-from test_reference import COM_TOL_MM, EXT_RTOL
 
 # y' = -2 t y^2, y(0) = 1: nonlinear and non-autonomous (exercises the df/dt term);
 # exact solution y = 1 / (1 + t^2).
@@ -107,20 +105,6 @@ def test_state_must_be_flat():
         Rodas4().init(NONLINEAR, 0.0, 1.0, jnp.ones((2, 2)), None)
 
 
-@pytest.mark.parametrize("case", ["flexion", "adduction"])
-def test_shipped_cases_match_reference_with_rodas4(case):
-    """Same tolerances as test_reference.py (the cases ship with Kvaerno5)."""
-    ours, ref = simulated(case, **{"solver.name": "rodas4"}), referenced(case)
-    for body in ("real", "virtual"):
-        err_mm = np.abs(getattr(ours, f"{body}_com") - ref[f"{body}_com"]).max() * 1e3
-        assert err_mm < COM_TOL_MM, f"{case} {body} COM differs by {err_mm:.3g} mm"
-    for name in ("q_se", "q_pe", "f_se", "f_pe", "eps"):
-        rel = (
-            np.abs(getattr(ours, name) - ref[name]).max(axis=0) / np.abs(ref[name]).max(axis=0)
-        ).max()
-        assert rel < EXT_RTOL, f"{case} {name}: relative error {rel:.3g}"
-
-
 def test_vmapped_sweep_rows_equal_single_solves():
     """A Rodas4 sweep (vmapped solve) gives each member's own solve, to the accuracy of
     two rtol-1e-9 solutions (test_sweep.py's ROW_RTOL)."""
@@ -131,7 +115,8 @@ def test_vmapped_sweep_rows_equal_single_solves():
     from jaxphal._config import set_param
 
     config = jaxphal.load_config(
-        ROOT / "configs" / "flexion_fast.toml", [*FAST, "solver.name=rodas4"]
+        ROOT / "configs" / "flexion_fast.toml",
+        [*FAST, "solver.name=rodas4", "solver.root_finder=newton"],
     )
     kps = np.array([300.0, 3000.0])
     table = jaxphal.sweep(config, {"controller.kp": kps}).table

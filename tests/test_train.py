@@ -156,13 +156,40 @@ def test_cli_bad_input_one_line(args, message):
 
 
 @pytest.mark.slow
-def test_shipped_training_run_learns(tmp_path):
-    """The README's run (3M env steps, ~5 min): mean tip error under 1 mm and a return
-    within a few times the PD CNS's, far from zero and random."""
-    result = ppo.train(
-        ppo.PPOConfig(env="PhalangeTrack"), tmp_path, progress=False, eval_episodes=8
-    )
+@pytest.mark.parametrize("task", ["PhalangeTrack", "PhalangeReach"])
+def test_shipped_training_run_beats_the_pd_cns(tmp_path, task):
+    """The README's claim: the shipped run (seed 0, 3M env steps, ~5 min each) scores
+    above the paper's PD CNS on the evaluation episodes, without a termination, with a
+    tip error below the CNS's."""
+    result = ppo.train(ppo.PPOConfig(env=task), tmp_path, progress=False, eval_episodes=16)
     rows = result["eval"]
-    assert rows["ppo"]["tip_error_mm"] < 1.0 and rows["ppo"]["terminated"] == 0.0
-    assert rows["ppo"]["return_mean"] > 0.05 * rows["zero"]["return_mean"]
-    assert rows["ppo"]["return_mean"] > 0.05 * rows["random"]["return_mean"]
+    assert rows["ppo"]["terminated"] == 0.0
+    assert rows["ppo"]["return_mean"] > rows["pd_cns"]["return_mean"], rows
+    assert rows["ppo"]["tip_error_mm"] < rows["pd_cns"]["tip_error_mm"], rows
+
+
+def test_terminating_never_beats_the_worst_continuation_in_ppo_returns():
+    """A constructed case: with an error cap of 0 the worst continuation is realisable
+    (every activation at 1 costs exactly the termination rate each step). Its discounted
+    return, summed from the env's rewards, is the lowest any continuation can score, and
+    the trainer's reward for terminating on the first step (a non-finite action) must not
+    exceed it; it equals it, so the charge is no larger than it has to be either."""
+    env = envs.PhalangeTrack()
+    params = eqx.tree_at(lambda p: p.error_cap, env.default_params, jax.numpy.asarray(0.0))
+    gamma = ppo.PPOConfig().gamma
+    _, s = env.reset(jax.random.PRNGKey(0), params)
+    step = jax.jit(env.step_env)
+
+    def body(state, _):
+        _, state, r, term, trunc, _ = env.step_env(None, state, jax.numpy.ones(4), params)
+        return state, (r, term)
+
+    n = int(env.num_steps(params))
+    _, (rewards, term) = jax.jit(lambda s: jax.lax.scan(body, s, None, length=n))(s)
+    assert not np.asarray(term).any()
+    worst = float(np.sum(np.asarray(rewards) * gamma ** np.arange(len(rewards))))
+    _, _, r, term, _, info = step(None, s, jax.numpy.full(4, np.nan), params)
+    assert bool(term)
+    shaped = float(ppo.discounted_reward(env, params, gamma, r, term, info))
+    assert shaped <= worst + 1e-12 * abs(worst)
+    np.testing.assert_allclose(shaped, worst, rtol=1e-9)

@@ -41,6 +41,11 @@ BAD = [
         "trajectory.t_start: must be < sim.t_end = 1.0 when command.offsets has knots",
     ),
     ({**KNOTS, "trajectory.t_start": 3.0}, "trajectory.t_start: must be < sim.t_end"),
+    (
+        {"solver.name": "rodas4"},  # flexion_fast sets root_finder = "chord"
+        "solver.root_finder: 'chord' does nothing with solver.name = 'rodas4' (no stage solves)",
+    ),
+    ({"solver.name": "tsit5"}, "solver.root_finder: 'chord' does nothing with solver.name"),
 ]
 
 
@@ -62,6 +67,8 @@ def test_bound_is_refused_with_one_line(overrides, message):
         {"sim.t_end": 1e4, "sim.save_dt": 0.01},  # 1e6 samples, ~1.6 GB
         {**KNOTS, "trajectory.t_start": 0.5},
         {"trajectory.t_start": 3.0},  # no knots: t_start past t_end is a plain hold
+        {"solver.name": "rodas4", "solver.root_finder": "newton"},
+        {"solver.name": "auto", "solver.root_finder": "chord"},  # chord for the gradients
     ],
 )
 def test_values_at_the_bounds_are_accepted(overrides):

@@ -54,7 +54,6 @@ class PPOConfig:
     lr: float = 3e-4
     max_grad_norm: float = 0.5
     reward_scale: float = 10.0  # rewards x reward_scale / (10 dt): O(1) per step
-    reward_floor: float = -1000.0  # scaled rewards clipped below (termination penalties)
     anneal_lr: bool = True  # linear decay of the learning rate to 0
     hidden: int = 128
     seed: int = 0
@@ -123,7 +122,7 @@ def make(cfg: PPOConfig, env=None, params=None):
                 raw=raw,
                 logp=logp,
                 value=value,
-                reward=jnp.maximum(reward * scale, cfg.reward_floor),
+                reward=scale * discounted_reward(env, params, cfg.gamma, reward, term, info),
                 term=term,
                 done=done,
                 final_value=final_value,
@@ -325,6 +324,17 @@ def train(
         history, out / "learning_curve.png", title=f"PPO on {cfg.env}", baselines=baselines
     )
     return result
+
+
+def discounted_reward(env, params, gamma: float, reward, terminated, info):
+    """The env's reward with a terminated step's charge for the horizon left replaced by
+    its discounted value, the termination rate summed with discount over the steps left:
+    what PPO's discounted return would have charged the worst continuation, so
+    terminating never scores better in what PPO optimises either. Bounded by
+    rate dt / (1 - gamma), where the env's undiscounted charge can reach thousands."""
+    left = jnp.maximum(jnp.round((params.horizon - info["t"]) / params.dt), 0.0)
+    worst = env.termination_rate(params) * params.dt * (1.0 - gamma ** (left + 1)) / (1.0 - gamma)
+    return jnp.where(terminated, -worst, reward)
 
 
 def _clip(grads, max_norm: float):
