@@ -360,6 +360,7 @@ def cmd_sweep(args) -> int:
         out=out,
         resume=args.resume,
         progress=not args.quiet,
+        budget_s=args.budget,
     )
     info = dict(
         result.summary,
@@ -375,8 +376,9 @@ def cmd_sweep(args) -> int:
     if not args.quiet:
         rate = info["sims_per_s"]
         print(
-            f"{info['members']} members, {info['failures']} failed, "
-            f"{info['wall_s']:.1f} s"
+            f"{info['members']} members, {info['failures']} failed"
+            + (f" ({info['not_run']} not run: --budget spent)" if info["not_run"] else "")
+            + f", {info['wall_s']:.1f} s"
             + (f" ({rate:.1f} sims/s)" if rate else "")
             + f" on {len(info['devices'])} device(s) -> {out}/"
         )
@@ -650,6 +652,13 @@ def build_parser() -> argparse.ArgumentParser:
         "compiles the sweep, in turn",
     )
     p.add_argument("--resume", action="store_true", help="continue an interrupted sweep in DIR")
+    p.add_argument(
+        "--budget",
+        type=float,
+        metavar="SECONDS",
+        help="wall-clock budget: no chunk starts after it; finished members are kept, "
+        "the rest marked not_run (complete them with --resume)",
+    )
     p.add_argument("--out", required=True, metavar="DIR", help="output directory")
     p.add_argument("--no-figures", action="store_true")
     p.add_argument("-q", "--quiet", action="store_true")

@@ -33,7 +33,7 @@ from jax.sharding import SingleDeviceSharding
 from . import _metrics
 from ._config import ConfigError, check_value, check_values, get_param, set_param, to_dict
 from ._params import Config
-from ._solve import solve, status_name
+from ._solve import RESULTS, solve, status_name
 from .files import csv_text
 
 
@@ -163,6 +163,9 @@ def _run_chunk(exes: dict, params: dict, block: np.ndarray, devices: list, per_d
 
 
 # ------------------------------------------------------------------ sweep
+_FIRST_PASS_MIN = 2000  # steps every member gets before the slow ones are re-run
+
+
 @dataclasses.dataclass
 class SweepResult:
     """`table`: column -> 1-D NumPy array (one row per member, grid order);
@@ -197,6 +200,7 @@ def sweep(
     resume: bool = False,
     progress: bool = False,
     devices=None,
+    budget_s: float | None = None,
 ) -> SweepResult:
     """Run `config` for every member of `grid` ({dotted path: 1-D values}).
 
@@ -208,6 +212,15 @@ def sweep(
     marked in the `status` column; the others complete. With `out`, every finished
     chunk is written to `out/chunks/` at once and `out/results.csv` is rebuilt, so
     `resume=True` picks up where an interrupted sweep stopped.
+
+    Slow members do not hold the others (a vmapped call steps until its slowest member
+    ends): with `max_steps` >= 8000, every member first gets `max(2000, max_steps // 8)`
+    steps (several times what the paper's cases need), and the members that spend them
+    are re-run together with the full `max_steps` after the first pass
+    (`summary["rerun_members"]`; a second compile, made only when needed). With
+    `budget_s`, no chunk starts once that many seconds of solving have passed (`chunk`
+    sets the granularity): finished members are kept, the others get the status
+    `not_run`, and `resume=True` completes the sweep later.
     """
     from tqdm import tqdm
 
@@ -244,6 +257,8 @@ def sweep(
     writer = out is not None and jax.process_index() == 0
     matrix = np.stack([values[p] for p in grid], axis=1)  # (n, n_paths)
     n_chunks = math.ceil(n / size)
+    if budget_s is not None and not budget_s > 0:
+        raise ConfigError(f"--budget: must be > 0 seconds, got {budget_s}")
     chunk_dir = None
     if out is not None:
         out = Path(out)
@@ -276,74 +291,127 @@ def sweep(
                     "grid": {k: v.tolist() for k, v in grid.items()},
                 },
             )
-    exes, compile_s = _compiled(config, names, keep_trajectories, tuple(devices), per_device)
-    params = {d: jax.device_put(config.params, d) for d in exes}
-    rows: list[dict] = [None] * n_chunks
-    trajs = [None] * n_chunks
+    max_steps = config.options.max_steps
+    first = max(_FIRST_PASS_MIN, max_steps // 8) if max_steps >= 4 * _FIRST_PASS_MIN else max_steps
+    passes = {first: None, max_steps: None}  # step budget -> executables, compiled on use
+    compile_s = 0.0
+
+    def executables(steps):
+        nonlocal compile_s
+        if passes[steps] is None:
+            budgeted = dataclasses.replace(
+                config, options=dataclasses.replace(config.options, max_steps=steps)
+            )
+            exes, seconds = _compiled(
+                budgeted, names, keep_trajectories, tuple(devices), per_device
+            )
+            passes[steps], compile_s = exes, compile_s + seconds
+        return passes[steps]
+
+    params = {
+        d: jax.device_put(config.params, d)
+        for d in devices
+        if d.process_index == jax.process_index()
+    }
+    executables(first)
+    compile_first = compile_s
+    metrics: dict[str, np.ndarray] = {}  # column -> (n,), filled as members finish
+    done = np.zeros(n, bool)
+    trajs = [None] * n
     t0 = time.perf_counter()
     computed = 0
-    bar = tqdm(range(n_chunks), desc="sweep", unit="chunk", disable=not progress)
-    for k in bar:
-        lo, hi = k * size, min((k + 1) * size, n)
-        path = chunk_dir / f"chunk_{k:05d}.npz" if chunk_dir else None
+
+    def run(members, steps, path):
+        """Solve `members` (indices, at most `size`) with a budget of `steps` steps, or
+        load them from `path` on resume; store their rows (and the chunk file)."""
+        nonlocal computed
         if resume and path is not None and path.exists():
             with np.load(path) as f:
-                rows[k] = {name: f[name] for name in f.files}
-            continue
-        block = matrix[lo:hi]
-        if hi - lo < size:  # pad the last chunk with copies of its last member
-            block = np.concatenate([block, np.repeat(block[-1:], size - (hi - lo), axis=0)])
-        metrics, traj = _run_chunk(exes, params, block, devices, per_device)
-        metrics = {name: v[: hi - lo] for name, v in metrics.items()}
-        rows[k] = metrics
-        computed += hi - lo
-        if keep_trajectories:
-            trajs[k] = jax.tree_util.tree_map(lambda x: x[: hi - lo], traj)
-        if writer:
-            import io
+                rows = {name: f[name] for name in f.files}
+        else:
+            block = matrix[members]
+            if len(members) < size:  # pad the last chunk with copies of its last member
+                block = np.concatenate([block, np.repeat(block[-1:], size - len(members), 0)])
+            rows, traj = _run_chunk(executables(steps), params, block, devices, per_device)
+            rows = {name: v[: len(members)] for name, v in rows.items()}
+            computed += len(members)
+            if keep_trajectories:
+                for j, i in enumerate(members):
+                    trajs[i] = jax.tree_util.tree_map(lambda x, j=j: x[j], traj)
+            if writer:
+                import io
 
-            buf = io.BytesIO()
-            np.savez(buf, **metrics)
-            write_atomic(path, buf.getvalue())
-            write_atomic(out / "results.csv", _results_csv(grid, values, rows))
-    wall = time.perf_counter() - t0
-    table = _table(grid, values, rows)
+                buf = io.BytesIO()
+                np.savez(buf, **rows)
+                write_atomic(path, buf.getvalue())
+        for name, v in rows.items():
+            metrics.setdefault(name, np.zeros(n, v.dtype))[members] = v
+        done[members] = True
+        if writer:
+            write_atomic(out / "results.csv", _results_csv(grid, values, metrics, done))
+
+    def spent() -> bool:
+        return budget_s is not None and time.perf_counter() - t0 >= budget_s
+
+    bar = tqdm(total=n, desc="sweep", unit="member", disable=not progress)
+    for k in range(n_chunks):
+        if spent():
+            break
+        members_k = np.arange(k * size, min((k + 1) * size, n))
+        run(members_k, first, chunk_dir / f"chunk_{k:05d}.npz" if chunk_dir else None)
+        bar.update(len(members_k))
+    rerun = np.zeros(0, int)
+    if first < max_steps and done.any():  # the members that spent the first budget
+        rerun = np.nonzero(done & (metrics["result"] == int(RESULTS.max_steps_reached._value)))[0]
+        for k in range(math.ceil(len(rerun) / size)):
+            if spent():
+                done[rerun[k * size :]] = False  # not finished: resume re-runs them
+                break
+            path = chunk_dir / f"rerun_{k:05d}.npz" if chunk_dir else None
+            run(rerun[k * size : (k + 1) * size], max_steps, path)
+    bar.close()
+    wall = time.perf_counter() - t0 - (compile_s - compile_first)  # solving only
+    table = _table(grid, values, metrics, done)
+    if keep_trajectories and done.all():
+        kept = [t for t in trajs if t is not None]
+        trajectories = jax.tree_util.tree_map(lambda *xs: np.stack(xs), *kept) if kept else None
+    else:
+        trajectories = None
     summary = {
         "members": n,
-        "failures": int(np.sum(table["status"] != "ok")),
+        "failures": int(np.sum((table["status"] != "ok") & done)),
+        "not_run": int(np.sum(~done)),
         "wall_s": wall,
         "compile_s": compile_s,
         "computed_members": computed,
+        "first_pass_steps": first,
+        "rerun_members": len(rerun),
         "sims_per_s": computed / wall if computed and wall > 0 else None,
         "devices": [str(d) for d in devices],
         "chunk_per_device": per_device,
         "peak_memory_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
     }
-    trajectories = None
-    if keep_trajectories:
-        kept = [t for t in trajs if t is not None]
-        trajectories = (
-            jax.tree_util.tree_map(lambda *xs: np.concatenate(xs), *kept) if kept else None
-        )
     return SweepResult(table, trajectories, summary)
 
 
-def _table(grid, values, rows) -> dict[str, np.ndarray]:
-    done = [r for r in rows if r is not None]
-    m = {name: np.concatenate([r[name] for r in done]) for name in done[0]} if done else {}
-    count = len(next(iter(m.values()))) if m else 0
-    table = {p: values[p][:count] for p in grid}
-    n_mtu = sum(name.startswith("f_se_peak_") for name in m)
+def _table(grid, values, metrics: dict, done: np.ndarray) -> dict[str, np.ndarray]:
+    """Every member in grid order; the metrics of those not run are NaN (0 steps), their
+    status `not_run`."""
+    table = {p: values[p] for p in grid}
+    n_mtu = sum(name.startswith("f_se_peak_") for name in metrics)
     order = ["tracking_mse_mm2", "tracking_rms_mm", "tip_max_mm", "effort", "steps"]
     order += [f"f_se_{k}_{i}" for k in ("peak", "min") for i in range(1, n_mtu + 1)]
     for name in order:
-        if name in m:
-            table[name] = m[name]
-    codes = m.get("result", np.zeros(0, int))
-    table["status"] = np.array([status_name(c) for c in codes], dtype=object)
+        if name in metrics:
+            col = metrics[name]
+            table[name] = np.where(done, col, 0 if name == "steps" else np.nan)
+    codes = metrics.get("result", np.zeros(len(done), int))
+    table["status"] = np.array(
+        [status_name(c) if d else "not_run" for c, d in zip(codes, done)], dtype=object
+    )
     return table
 
 
-def _results_csv(grid, values, rows) -> str:
-    table = _table(grid, values, rows)
+def _results_csv(grid, values, metrics, done) -> str:
+    table = _table(grid, values, metrics, done)
     return csv_text(list(table), zip(*table.values()))

@@ -8,6 +8,7 @@ import os
 import socket
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import jax
@@ -310,3 +311,42 @@ def test_lu_matches_lineax(transpose):
     np.testing.assert_array_equal(solve_with(LU(batching="cpu-memberwise")), cpu)
     lhs = np.einsum("nji,nj->ni" if transpose else "nij,nj->ni", a, x)
     np.testing.assert_allclose(lhs, b, rtol=0, atol=1e-12)
+
+
+def test_slow_members_are_rerun_with_the_full_budget():
+    """At the default tolerances flexion_fast needs ~340 steps at K_P = 300 N/m and ~64,000
+    at 1e4 (the MTCs chatter): with max_steps = 8000 the first pass gives each member
+    2000 steps, the fast one finishes there, the slow one is re-run alone with all 8000
+    (and still does not finish)."""
+    config = jaxphal.load_config(
+        ROOT / "configs" / "flexion_fast.toml", ["sim.energy=false", "solver.max_steps=8000"]
+    )
+    r = sweep(config, {"controller.kp": np.array([300.0, 1e4])})
+    assert r.summary["first_pass_steps"] == 2000 and r.summary["rerun_members"] == 1
+    assert list(r.table["status"]) == ["ok", "max_steps_reached"]
+    assert r.table["steps"][0] < 2000 and r.table["steps"][1] == 8000
+
+
+def test_budget_keeps_the_finished_members(config, table, tmp_path, monkeypatch):
+    """A budget spent during the first chunk (each chunk made to take 2 s): that chunk's
+    members are kept, the rest are `not_run` (NaN metrics), and --resume completes the
+    sweep to the full table."""
+    run_chunk = _sweep._run_chunk
+
+    def slow(*args):
+        out = run_chunk(*args)
+        time.sleep(2.0)
+        return out
+
+    monkeypatch.setattr(_sweep, "_run_chunk", slow)
+    stopped = sweep(config, GRID, chunk=2, out=tmp_path, budget_s=1.0)
+    assert list(stopped.table["status"]) == ["ok", "ok", "not_run", "not_run"]
+    assert stopped.summary["not_run"] == 2 and stopped.summary["failures"] == 0
+    assert np.isnan(stopped.table["tracking_mse_mm2"][2:]).all()
+    for name, col in table.items():
+        np.testing.assert_array_equal(stopped.table[name][:2], col[:2])
+    monkeypatch.setattr(_sweep, "_run_chunk", run_chunk)
+    resumed = sweep(config, GRID, chunk=2, out=tmp_path, resume=True)
+    assert resumed.summary["computed_members"] == 2
+    for name, col in table.items():
+        np.testing.assert_array_equal(resumed.table[name], col)
