@@ -19,11 +19,13 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import itertools
 import math
 
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array, Float, Int, PRNGKeyArray
 
 import jaxphal
@@ -38,9 +40,18 @@ REASONS = ("none", "non_finite", "tendon_force", "tendon_slack", "tendon_length"
 PREVIEW = (0.05, 0.1, 0.2)  # look-ahead of the desired tip in the observation [s]
 
 
+def obs_layout(n_mtu: int) -> dict[str, slice]:
+    """Where each block of the observation lies, for `n_mtu` MTUs (`PhalangeEnv.observe`)."""
+    sizes = dict(rot=6, omega=3, tip=3, tip_vel=3, length=n_mtu, length_rate=n_mtu)
+    sizes.update(force=n_mtu, desired=3, desired_vel=3, preview=3 * len(PREVIEW))
+    sizes.update(last_action=n_mtu, phase=1)
+    ends = dict(zip(sizes, itertools.accumulate(sizes.values())))
+    return {k: slice(ends[k] - sizes[k], ends[k]) for k in sizes}
+
+
 def _obs_size(n_mtu: int) -> int:
     """Observation length for `n_mtu` MTUs (per MTU: length, rate, force, last action)."""
-    return 6 + 3 + 3 + 3 + 3 * n_mtu + 3 + 3 + 3 * len(PREVIEW) + n_mtu + 1
+    return obs_layout(n_mtu)["phase"].stop
 
 
 OBS_SIZE = _obs_size(4)  # the shipped physics configs' (4 MTUs)
@@ -82,6 +93,34 @@ class EnvState(eqx.Module):
     steps: Int[Array, ""]
     last_action: Float[Array, " n"]  # a in [0, 1]^n, as applied
     rest_length: Float[Array, " n"]  # tendon lengths at the start [m]
+
+
+# EnvParams scalars that must be positive (the rest: w_effort >= 0, length_range).
+_POSITIVE = ("dt", "horizon", "f_max", "error_cap", "max_force", "max_slack", "max_joint")
+
+
+def _check_env_values(values: dict) -> None:
+    """One-line ValueErrors naming the EnvParams field, as the config's checks do."""
+
+    def bad(key, rule, value):
+        raise ValueError(f"make_params: {key}: must be {rule}, got {value!r}")
+
+    values = {k: v for k, v in values.items() if k != "ranges"}
+    if any(isinstance(x, jax.core.Tracer) for x in jax.tree_util.tree_leaves(values)):
+        return  # traced (under jit or vmap): check before tracing
+    for key, value in values.items():
+        a = np.asarray(value, dtype=float)
+        if not np.isfinite(a).all():
+            bad(key, "finite", value)
+        if key in _POSITIVE and not (a > 0).all():
+            bad(key, "> 0", value)
+    if float(values["w_effort"]) < 0:
+        bad("w_effort", ">= 0", values["w_effort"])
+    lo, hi = map(float, values["length_range"])
+    if not 0 < lo < 1 < hi:
+        bad("length_range", "(lo, hi) with 0 < lo < 1 < hi", values["length_range"])
+    if float(values["horizon"]) < float(values["dt"]):
+        bad("horizon", f">= dt = {values['dt']}", values["horizon"])
 
 
 @functools.cache
@@ -167,6 +206,7 @@ class PhalangeEnv:
                 f"{self.config!r} has {self.num_actions} (its num_actions and obs_size)"
             )
         values.update(overrides)
+        _check_env_values(values)
         ranges = values.pop("ranges")
         plant0 = settle(
             physics, physics.controller.pretension, dt=float(values["dt"]), n_sub=self.n_sub

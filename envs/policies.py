@@ -37,14 +37,18 @@ class Policy(NamedTuple):
 
 def zero() -> Policy:
     """No activation at all (a = 0: every MTU relaxes)."""
-    return Policy(lambda params: (), lambda key, ps, obs, s, params: (jnp.zeros(4), ps), "zero")
+
+    def act(key, ps, obs, s, params):
+        return jnp.zeros(params.physics.n_mtu), ps
+
+    return Policy(lambda params: (), act, "zero")
 
 
 def random_uniform() -> Policy:
-    """a ~ U[0, 1]^4, a fresh draw every control interval."""
+    """a ~ U[0, 1]^n, a fresh draw every control interval."""
 
     def act(key, ps, obs, s, params):
-        return jax.random.uniform(key, (4,), dtype=jnp.float64), ps
+        return jax.random.uniform(key, (params.physics.n_mtu,), dtype=jnp.float64), ps
 
     return Policy(lambda params: (), act, "random")
 
@@ -53,7 +57,8 @@ def pretension() -> Policy:
     """Hold every MTU at the pre-tension F_PT (the start equilibrium)."""
 
     def act(key, ps, obs, s, params):
-        return jnp.full(4, params.physics.controller.pretension / params.f_max), ps
+        f_pt = params.physics.controller.pretension
+        return jnp.full(params.physics.n_mtu, f_pt / params.f_max), ps
 
     return Policy(lambda params: (), act, "pretension")
 
@@ -78,8 +83,9 @@ def pd_cns(kp: float | None = None, rd: float | None = None, n_sub: int = 1) -> 
         ctl = ph.controller
         k_p = ctl.kp if kp is None else kp
         r_d = ctl.rd if rd is None else rd
-        length = s.rest_length + obs[15:19] * _env._LEN
-        rate = obs[19:23] * _env._LEN_RATE
+        at = _env.obs_layout(ph.n_mtu)
+        length = s.rest_length + obs[at["length"]] * _env._LEN
+        rate = obs[at["length_rate"]] * _env._LEN_RATE
         v_len, v_rate = phys.virtual_tendons(ps.virtual, ph)
         f_cf = jnp.maximum(k_p * (length - v_len) + r_d * (rate - v_rate) + ctl.pretension, 0.0)
         v_cmd = lambda t: tasks.plan(s.task, t, ph.phalange.length, projected=True)[1]  # noqa: E731

@@ -174,6 +174,7 @@ SCHEMA: dict[str, dict[str, Spec]] = {
 # Values kept unused by the other trajectory kinds (they still live in `Path`).
 _PATH_FILLER = {"amplitude": 0.0, "rise": 1.0, "dwell": 0.0, "fall": 1.0, "radius": 1.0, "rpm": 1.0}
 _MIN_TENDON = 1e-9  # [m] an origin closer than this to its insertion is degenerate
+_ON_BONE = 1e-9  # [m] how far outside the phalange's cylinder an insertion may round
 
 
 def _bounds(key: str, v: float | int, spec: Spec) -> None:
@@ -277,6 +278,15 @@ def _cross_checks(c: dict) -> None:
         raise ConfigError(
             f"mtu.origins: {len(org)} origins for {len(ins)} insertions; need one per MTU"
         )
+    ph = c["phalange"]
+    for i, p in enumerate(ins):  # on or in the bone: 0 <= y <= l, |(x, z)| <= r
+        radial = math.hypot(p[0], p[2])
+        if not (-_ON_BONE <= p[1] <= ph["length"] + _ON_BONE and radial <= ph["radius"] + _ON_BONE):
+            raise ConfigError(
+                f"mtu.insertions[{i}]: {list(map(float, p))} is off the phalange (need "
+                f"0 <= y <= length = {ph['length']} and sqrt(x^2 + z^2) <= radius = "
+                f"{ph['radius']} m, body coordinates)"
+            )
     for i, (p, h) in enumerate(zip(ins, org)):
         if np.linalg.norm(h - p) < _MIN_TENDON:  # body frame = {0} at t = 0
             raise ConfigError(

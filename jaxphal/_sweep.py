@@ -163,7 +163,7 @@ def _run_chunk(exes: dict, params: dict, block: np.ndarray, devices: list, per_d
 
 
 # ------------------------------------------------------------------ sweep
-_FIRST_PASS_MIN = 2000  # steps every member gets before the slow ones are re-run
+_FIRST_PASS = (2000, 20_000)  # bounds of the steps every member gets before a re-run
 
 
 @dataclasses.dataclass
@@ -201,6 +201,7 @@ def sweep(
     progress: bool = False,
     devices=None,
     budget_s: float | None = None,
+    rerun_slow: bool = True,
 ) -> SweepResult:
     """Run `config` for every member of `grid` ({dotted path: 1-D values}).
 
@@ -214,10 +215,11 @@ def sweep(
     `resume=True` picks up where an interrupted sweep stopped.
 
     Slow members do not hold the others (a vmapped call steps until its slowest member
-    ends): with `max_steps` >= 8000, every member first gets `max(2000, max_steps // 8)`
-    steps (several times what the paper's cases need), and the members that spend them
-    are re-run together with the full `max_steps` after the first pass
-    (`summary["rerun_members"]`; a second compile, made only when needed). With
+    ends): with `rerun_slow` and `max_steps` >= 8000, every member first gets
+    `max_steps // 8` steps, within [2000, 20000] (several times what the paper's cases
+    need), and the members that spend them are re-run together with the full `max_steps`
+    after the first pass (`summary["rerun_members"]`; a second compile, made only when
+    needed). With
     `budget_s`, no chunk starts once that many seconds of solving have passed (`chunk`
     sets the granularity): finished members are kept, the others get the status
     `not_run`, and `resume=True` completes the sweep later.
@@ -292,7 +294,9 @@ def sweep(
                 },
             )
     max_steps = config.options.max_steps
-    first = max(_FIRST_PASS_MIN, max_steps // 8) if max_steps >= 4 * _FIRST_PASS_MIN else max_steps
+    first = min(max(_FIRST_PASS[0], max_steps // 8), _FIRST_PASS[1])
+    if not rerun_slow or max_steps < 4 * _FIRST_PASS[0]:
+        first = max_steps
     passes = {first: None, max_steps: None}  # step budget -> executables, compiled on use
     compile_s = 0.0
 

@@ -14,7 +14,10 @@ Sections (``--only``):
   next to a Python loop over `simulate` (each solver) and the SciPy
   reference, with peak memory;
 - ``env`` (added by the CLI from `jaxphal.envs.bench`): env steps/s of one Gymnasium env,
-  a 64-env vector env and 256 JAX-native envs stepped inside `lax.scan`.
+  a 64-env vector env and 256 JAX-native envs stepped inside `lax.scan`;
+- ``gains`` (only with ``--only``: tens of minutes): the K_P x R_D gain range of every
+  case, swept in one pass and with slow members re-run, steps per member and the
+  single-solve times of the paper's gains, the median member and the slowest.
 Timings are best-of-N wall clock on this machine.
 """
 
@@ -340,17 +343,76 @@ def bench_sweep(args) -> dict:
     return rows
 
 
+GAIN_GRID = {"controller.kp": (1e3, 3e4, 8), "controller.rd": (1.0, 100.0, 5)}  # log spaced
+
+
+def bench_gains(args) -> dict:
+    """The gain range of every paper case: the full-factorial K_P x R_D grid `GAIN_GRID`
+    at the default tolerances (max_steps 2e5), swept in one pass (every member held until
+    the slowest ends) and with the slow members re-run; steps per member (median, max)
+    and single-solve times of the paper's gains, the median member and the slowest."""
+    import numpy as np
+
+    from ._config import set_param
+    from ._solve import compiled_solve
+    from ._sweep import sweep
+
+    grid = {k: np.geomspace(*v) for k, v in GAIN_GRID.items()}
+    rows = {}
+    for case in ("flexion", "adduction", "circumduction"):
+        cfg = load_config(case, ["sim.energy=false", "solver.max_steps=200000"])
+        row = {}
+        for label, rerun in (("one pass", False), ("slow re-run", True)):
+            r = sweep(cfg, grid, rerun_slow=rerun)
+            row[f"sweep_s ({label})"] = r.summary["wall_s"]
+        steps, status = r.table["steps"], r.table["status"]
+        order = np.argsort(steps)
+        solve = compiled_solve(cfg)
+        members = {"paper gains": cfg.params}
+        for name, i in (("median member", order[len(order) // 2]), ("slowest member", order[-1])):
+            p = cfg.params
+            for path in grid:
+                p = set_param(p, path, float(r.table[path][i]))
+            members[
+                f"{name} (K_P {r.table['controller.kp'][i]:.3g}, R_D "
+                f"{r.table['controller.rd'][i]:.3g})"
+            ] = p
+        for name, p in members.items():
+            traj = solve(p)
+            row[f"{name}: steps"] = int(traj.stats.num_steps)
+            row[f"{name}: solve_s"] = best_of(lambda p=p: solve(p), min(args.repeats, 2))
+        row.update(
+            members=len(steps),
+            ok=int(np.sum(status == "ok")),
+            steps_median=float(np.median(steps)),
+            steps_max=int(steps.max()),
+            rerun_members=r.summary["rerun_members"],
+        )
+        rows[case] = row
+        print(
+            f"\ngain range, {case}: {row['ok']}/{row['members']} ok, steps per member median "
+            f"{row['steps_median']:.0f}, max {row['steps_max']} "
+            f"({row['rerun_members']} re-run)"
+        )
+        for k, v in row.items():
+            if ":" in k or k.startswith("sweep"):
+                print(f"  {k:60s} {v:10.3f}" if isinstance(v, float) else f"  {k:60s} {v:10d}")
+    return rows
+
+
 SECTIONS = {
     "startup": bench_startup,
     "simulate": bench_simulate,
     "grad": bench_grad,
     "sweep": bench_sweep,
+    "gains": bench_gains,
 }
+SLOW = ("gains",)  # minutes: only with --only
 
 
 def main(args, sections=SECTIONS) -> int:
     """Run the sections named by `args.only` (default: all of `sections`)."""
-    only = args.only.split(",") if args.only else list(sections)
+    only = args.only.split(",") if args.only else [s for s in sections if s not in SLOW]
     unknown = [s for s in only if s not in sections]
     if unknown:
         raise ConfigError(f"--only: unknown section {unknown[0]!r}; expected {', '.join(sections)}")

@@ -224,6 +224,24 @@ def test_spaces_follow_the_physics():
         envs.PhalangeTrack().make_params(three)
 
 
+@pytest.mark.parametrize(
+    "overrides, message",
+    [
+        ({"dt": 0.0}, "make_params: dt: must be > 0, got 0.0"),
+        ({"dt": float("nan")}, "make_params: dt: must be finite, got nan"),
+        ({"horizon": 0.005}, "make_params: horizon: must be >= dt = 0.01, got 0.005"),
+        ({"f_max": -0.05}, "make_params: f_max: must be > 0, got -0.05"),
+        ({"w_effort": -1.0}, "make_params: w_effort: must be >= 0, got -1.0"),
+        ({"error_cap": 0.0}, "make_params: error_cap: must be > 0"),
+        ({"length_range": (1.2, 1.6)}, "make_params: length_range: must be (lo, hi) with"),
+    ],
+)
+def test_make_params_refuses_bad_values_in_one_line(overrides, message):
+    with pytest.raises(ValueError) as e:
+        envs.PhalangeTrack().make_params(**overrides)
+    assert str(e.value).startswith(message) and "\n" not in str(e.value), str(e.value)
+
+
 def test_functional_env_jit_vmap_one_trace(track):
     """Params (physics, dt, weights) are traced: a vmapped batch with per-env values
     and new values afterwards reuse one compilation; a batch runs in one lax.scan."""
@@ -444,3 +462,20 @@ def test_baselines_rank():
     }
     assert ret["pd_cns"] > -5.0  # mean tip error well under 1 mm
     assert ret["zero"] < 20 * ret["pd_cns"] and ret["random"] < 20 * ret["pd_cns"]
+
+
+def test_obs_layout_names_the_blocks(track):
+    """The layout the PD CNS reads its tendon lengths from matches `observe`."""
+    from jaxphal.envs import _env
+
+    params = track.default_params
+    _, s = track.reset(jax.random.PRNGKey(0), params)
+    a = jnp.array([0.1, 0.2, 0.3, 0.4])
+    obs, s, *_ = jax.jit(track.step_env)(None, s, a, params)
+    at = _env.obs_layout(4)
+    assert at["phase"].stop == track.obs_size == obs.shape[0]
+    np.testing.assert_array_equal(obs[at["last_action"]], a)
+    np.testing.assert_allclose(float(obs[at["phase"]][0]), float(s.t / params.horizon))
+    r = phys.readout(s.plant, params.physics)
+    np.testing.assert_allclose(obs[at["length"]], (r.length - s.rest_length) / _env._LEN)
+    np.testing.assert_allclose(obs[at["force"]], r.f_se / params.f_max)

@@ -18,6 +18,11 @@ TINY = {"sim.t_end": 1.0}
 KNOTS = {"command.offsets": [[0.0, 0.0, 0.0]] * 2}
 
 
+# The shipped insertions: on the surface, r / sqrt(2) off the axis in x and z.
+_A = 0.005 / math.sqrt(2)
+_INSERTIONS = [[sx * _A, 0.01, sz * _A] for sx, sz in ((-1, -1), (-1, 1), (1, -1), (1, 1))]
+
+
 def _tiny(**overrides):
     return jp.load_config("flexion_fast", {**TINY, **overrides})
 
@@ -46,6 +51,12 @@ BAD = [
         "solver.root_finder: 'chord' does nothing with solver.name = 'rodas4' (no stage solves)",
     ),
     ({"solver.name": "tsit5"}, "solver.root_finder: 'chord' does nothing with solver.name"),
+    (
+        {"mtu.insertions": [[1.0, 0.01, 0.0]] + _INSERTIONS[1:]},  # 1 m off the bone
+        "mtu.insertions[0]: [1.0, 0.01, 0.0] is off the phalange (need 0 <= y <= length",
+    ),
+    ({"mtu.insertions": [[0.0, 0.041, 0.0]] + _INSERTIONS[1:]}, "mtu.insertions[0]: "),
+    ({"mtu.insertions": [[0.0, -0.001, 0.0]] + _INSERTIONS[1:]}, "mtu.insertions[0]: "),
 ]
 
 
@@ -69,6 +80,8 @@ def test_bound_is_refused_with_one_line(overrides, message):
         {"trajectory.t_start": 3.0},  # no knots: t_start past t_end is a plain hold
         {"solver.name": "rodas4", "solver.root_finder": "newton"},
         {"solver.name": "auto", "solver.root_finder": "chord"},  # chord for the gradients
+        {"mtu.insertions": [[0.0, 0.04, 0.005]] + _INSERTIONS[1:]},  # the tip's rim
+        {"mtu.insertions": [[0.0, 0.0, 0.0]] + _INSERTIONS[1:]},  # the base, on the axis
     ],
 )
 def test_values_at_the_bounds_are_accepted(overrides):
@@ -167,6 +180,7 @@ GRID_BAD = [
     ({"joint.kr[0]": [-1.0]}, "joint.kr[0]: must be >= 0, got -1.0"),
     ({"trajectory.amplitude": [0.5, 2.0]}, "trajectory.amplitude: must be within +-pi/2"),
     ({"controller.kp": [1.0], "controller.pretension": [0.0]}, "controller.pretension"),
+    ({"mtu.insertions[0,0]": [0.0, 1.0]}, "mtu.insertions[0]: [1.0, 0.01, "),  # 1 m off
 ]
 
 
