@@ -44,6 +44,7 @@ _EXPORTS = {
     "Trajectory": "_solve",
     "simulate": "_solve",
     "solve": "_solve",
+    "status": "_solve",
     "rollout": "_grad",
     "SweepResult": "_sweep",
     "sweep": "_sweep",
@@ -78,6 +79,7 @@ __all__ = [
     "load_config",
     "rollout",
     "set_param",
+    "status",
     "simulate",
     "solve",
     "sweep",
@@ -99,7 +101,16 @@ if TYPE_CHECKING:
     from ._grad import rollout
     from ._params import MTU, Config, Controller, Drive, Joint, Options, Params, Path, Phalange
     from ._paths import desired_angle, desired_tip
-    from ._solve import RESULTS, Energy, SimulationError, Stats, Trajectory, simulate, solve
+    from ._solve import (
+        RESULTS,
+        Energy,
+        SimulationError,
+        Stats,
+        Trajectory,
+        simulate,
+        solve,
+        status,
+    )
     from ._sweep import SweepResult, sweep
 
 

@@ -13,6 +13,7 @@ cached (failures are reported through the solver's result code, never as silent 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
 import sys
 import time
@@ -185,13 +186,15 @@ def cmd_simulate(args) -> int:
 
     from . import _figures
     from ._config import load_config
-    from ._solve import check, compiled_solve
+    from ._solve import check, compiled_solve, deadline, status
     from .files import csv_text, staged_dir, write_atomic, write_json
 
     timings = {"import": time.perf_counter() - _T0}
+    if args.budget is not None and not args.budget > 0:
+        raise CLIError(f"--budget: must be > 0 seconds, got {args.budget:g}")
     config = load_config(args.config, args.set)
     out = Path(args.out) if args.out else Path("out") / Path(args.config).stem
-    exe = compiled_solve(config, timings)
+    exe = compiled_solve(config, timings, budget=args.budget is not None)
     if timings["source"] == "compiled":
         _say(
             args,
@@ -199,15 +202,27 @@ def cmd_simulate(args) -> int:
             "(cached for the next run with these options)",
         )
     t0 = time.perf_counter()
-    traj = jax.block_until_ready(exe(config.params))
+    with deadline(args.budget) if args.budget is not None else contextlib.nullcontext():
+        traj = jax.block_until_ready(exe(config.params))
     timings["solve"] = time.perf_counter() - t0
-    check(traj)
-    info = summary(traj, config, timings)  # timings filled in below, before writing
+    stopped = status(traj.stats.result) == "budget"
+    if not stopped:
+        check(traj)
     traj = jax.tree_util.tree_map(np.asarray, traj)
+    if stopped:  # keep the samples reached (at least t = 0), no figures
+        reached = np.isfinite(traj.real_com).all(axis=1) & np.isfinite(traj.q_se).all(axis=1)
+        traj = jax.tree_util.tree_map(
+            lambda x: x[reached] if x.shape[:1] == reached.shape else x, traj
+        )
+    info = summary(traj, config, timings)  # timings filled in below, before writing
+    if stopped:
+        info["t_reached"] = float(traj.t[-1])
     with staged_dir(out, owned=SIMULATE_OUTPUTS) as tmp:
         write_atomic(tmp / "trajectory.csv", csv_text(*trajectory_table(traj)))
         kind = config.params.path.kind
-        if not args.no_figures:
+        if stopped:
+            write_json(tmp / "summary.json", info)
+        elif not args.no_figures:
             t0 = time.perf_counter()
             _figures.write_all(traj, tmp / "figures", kind, gif=False, progress=not args.quiet)
             timings["figures"] = time.perf_counter() - t0
@@ -215,7 +230,17 @@ def cmd_simulate(args) -> int:
                 t0 = time.perf_counter()
                 _figures.animation(traj, tmp / "figures" / "animation.gif")
                 timings["gif"] = time.perf_counter() - t0
-        write_json(tmp / "summary.json", info)
+            write_json(tmp / "summary.json", info)
+        else:
+            write_json(tmp / "summary.json", info)
+    if stopped:
+        raise CLIError(
+            f"--budget: the {args.budget:g} s wall-clock budget ran out at t = "
+            f"{info['t_reached']:g} s of {config.options.t_end:g} s "
+            f"({info['solver']['steps']} steps); {out}/trajectory.csv and summary.json hold "
+            "the part reached",
+            code=EXIT_FAILED,
+        )
     if not args.quiet:
         print(
             f"{info['case']}: tracking RMS {info['tracking_rms_mm']:.3g} mm, tip RMS "
@@ -546,6 +571,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", metavar="DIR", help="output directory (default: out/<case name>)")
     p.add_argument("--no-figures", action="store_true", help="skip the figures")
     p.add_argument("--no-gif", action="store_true", help="skip the animation")
+    p.add_argument(
+        "--budget",
+        type=float,
+        metavar="SECONDS",
+        help="wall-clock budget of the solve: stop when spent, writing the trajectory "
+        "reached (no figures) and exiting 1",
+    )
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bars or summary line")
     p.set_defaults(func=cmd_simulate)
 

@@ -2,8 +2,11 @@
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import functools
+import math
+import time
 
 import diffrax as dfx
 import equinox as eqx
@@ -172,6 +175,70 @@ def _solver(
     )
 
 
+# Wall-clock deadline (time.monotonic()) of the solve now running with a budget (`deadline`).
+_DEADLINE = [math.inf]
+_CHECK_EVERY = 64  # steps between two looks at the clock (a host callback each)
+
+
+class _Deadline(dfx.AbstractAdaptiveStepSizeController):
+    """Wraps a step-size controller: every `_CHECK_EVERY` attempted steps a host callback
+    compares the clock with `_DEADLINE`; past it, the solve stops with
+    `RESULTS.event_occurred`, reported as the status 'budget'. The steps themselves are
+    the wrapped controller's, so a solve that finishes in time is unchanged."""
+
+    controller: dfx.AbstractAdaptiveStepSizeController
+
+    @property
+    def rtol(self):
+        return self.controller.rtol
+
+    @property
+    def atol(self):
+        return self.controller.atol
+
+    @property
+    def norm(self):
+        return self.controller.norm
+
+    def wrap(self, direction):
+        return _Deadline(self.controller.wrap(direction))
+
+    def init(self, terms, t0, t1, y0, dt0, args, func, error_order):
+        t1, inner = self.controller.init(terms, t0, t1, y0, dt0, args, func, error_order)
+        return t1, (inner, jnp.zeros((), jnp.int32))
+
+    def adapt_step_size(self, t0, t1, y0, y1_candidate, args, y_error, error_order, state):
+        inner, count = state
+        keep, next_t0, next_t1, jump, inner, result = self.controller.adapt_step_size(
+            t0, t1, y0, y1_candidate, args, y_error, error_order, inner
+        )
+        late = jax.lax.cond(
+            count % _CHECK_EVERY == _CHECK_EVERY - 1,
+            lambda t: jax.pure_callback(
+                lambda t: np.full(np.shape(t), time.monotonic() > _DEADLINE[0]),
+                jax.ShapeDtypeStruct((), jnp.bool_),
+                t,
+                vmap_method="expand_dims",
+            ),
+            lambda t: jnp.zeros((), jnp.bool_),
+            t1,
+        )
+        result = RESULTS.where(late, RESULTS.event_occurred, result)
+        return keep, next_t0, next_t1, jump, (inner, count + 1), result
+
+
+@contextlib.contextmanager
+def deadline(budget_s: float):
+    """Solves with a budget (`solve(..., budget=True)`) run inside stop `budget_s` wall-clock
+    seconds after entering."""
+    old = _DEADLINE[0]
+    _DEADLINE[0] = time.monotonic() + budget_s
+    try:
+        yield
+    finally:
+        _DEADLINE[0] = old
+
+
 def resolved(options: Options, differentiated: bool) -> Options:
     """`options` with `solver = "auto"` made concrete: Rodas4 for forward solves (2-5x
     faster than Kvaerno5 per solve and 10-100x more accurate at the same tolerances) and
@@ -208,6 +275,7 @@ def solve(
     adjoint: dfx.AbstractAdjoint | None = None,
     progress: bool = False,
     batching: str = "vmap",
+    budget: bool = False,
 ) -> Trajectory:
     """Integrate the model from rest over [0, t_end] and sample it every `save_dt`.
 
@@ -216,7 +284,9 @@ def solve(
     `trajectory.stats.result` and the states after it are non-finite.
     `batching` picks how a vmapped solve runs its linear algebra (`jaxphal._linalg`):
     "vmap" (default, differentiable), "cpu" (vectorised solves, for CPU sweeps) or
-    "cpu-memberwise" (several CPU devices at once).
+    "cpu-memberwise" (several CPU devices at once). With `budget`, the solve stops (status
+    'budget', the samples after the stop non-finite) once the clock passes the deadline
+    set by `deadline`; a host callback every 64 steps looks at it.
     """
     options = resolved(options, differentiated=adjoint is not None)
     state0 = initial_state(params, options.energy)
@@ -242,6 +312,8 @@ def solve(
     )
     if params.path.kind == "circumduction":  # v_d jumps at t_start (eq. 27)
         controller = dfx.ClipStepSizeController(controller, jump_ts=params.path.t_start[None])
+    if budget:
+        controller = _Deadline(controller)
     sol = dfx.diffeqsolve(
         dfx.ODETerm(field),
         _solver(options, batching, blocks=blocks, block_field=block_field),
@@ -330,6 +402,8 @@ def status_name(code) -> str:
     """Short name of a `RESULTS` code: 'ok', 'max_steps_reached', ..."""
     for name, item in RESULTS._name_to_item.items():  # equinox Enumeration's name table
         if int(item._value) == int(code):
+            if item == RESULTS.event_occurred:  # the solves' one event: `_Deadline`
+                return "budget"
             return "ok" if item == RESULTS.successful else name
     return "failed"
 
@@ -347,14 +421,16 @@ def check(traj: Trajectory) -> Trajectory:
     if result != RESULTS.successful:
         finite = np.isfinite(np.asarray(traj.real_com)).all(axis=1)
         t_ok = float(np.asarray(traj.t)[finite][-1]) if finite.any() else 0.0
+        why = "its wall-clock budget ran out" if status(result) == "budget" else RESULTS[result]
         raise SimulationError(
-            f"solve failed after t = {t_ok:g} s ({int(traj.stats.num_steps)} steps): "
-            f"{RESULTS[result]}"
+            f"solve failed after t = {t_ok:g} s ({int(traj.stats.num_steps)} steps): {why}"
         )
     return traj
 
 
-def simulate(config: Config, *, throw: bool = True, progress: bool = False) -> Trajectory:
+def simulate(
+    config: Config, *, throw: bool = True, progress: bool = False, budget_s: float | None = None
+) -> Trajectory:
     """Simulate a `Config` (see `load_config`) and return its `Trajectory`.
 
     Jit-compiled; composes with `jax.jit`, `jax.vmap` and `jax.grad` (the parameters
@@ -363,24 +439,36 @@ def simulate(config: Config, *, throw: bool = True, progress: bool = False) -> T
     disk), compiling it on first use. A failed solve raises `SimulationError` (or, under
     a transformation, an `eqx.error_if` runtime error); `throw=False` returns it with
     `stats.result` set instead. `progress=True` shows a tqdm bar (not cached: the bar
-    is a host callback).
+    is a host callback). With `budget_s`, the solve stops after that many wall-clock
+    seconds (status 'budget'; with `throw=False` the trajectory holds the samples
+    reached, non-finite after); compiled apart, kept in memory only.
     """
     params = config.params
-    if progress or any(isinstance(x, jax.core.Tracer) for x in jax.tree.leaves(params)):
+    traced = any(isinstance(x, jax.core.Tracer) for x in jax.tree.leaves(params))
+    if budget_s is not None:
+        if not budget_s > 0:
+            raise ValueError(f"budget_s: must be > 0 seconds, got {budget_s}")
+        if traced or progress:
+            raise ValueError("budget_s: needs concrete parameters and no progress bar")
+        run = compiled_solve(config, budget=True)  # compiled first: the budget is for solving
+        with deadline(budget_s):
+            traj = run(params)
+    elif progress or traced:
         traj = _solve_jit(params, config.options, progress)
     else:
         traj = compiled_solve(config)(params)
     return check(traj) if throw else traj
 
 
-def compiled_solve(config: Config, timings: dict | None = None):
-    """The compiled `solve(params, config.options, throw=False)` for parameters shaped
-    like `config.params`, through the cache (`timings`: see `jaxphal.cache.compiled`)."""
+def compiled_solve(config: Config, timings: dict | None = None, budget: bool = False):
+    """The compiled `solve(params, config.options, throw=False, budget=budget)` for
+    parameters shaped like `config.params`, through the cache (`timings`: see
+    `jaxphal.cache.compiled`; a budgeted solve has a host callback and stays in memory)."""
     from . import cache
 
     return cache.compiled(
-        "solve",
-        _solve_for(config.options),
+        "solve_budget" if budget else "solve",
+        _solve_for(config.options, budget),
         (config.params,),
         static=config.options,
         timings=timings,
@@ -388,8 +476,8 @@ def compiled_solve(config: Config, timings: dict | None = None):
 
 
 @functools.cache
-def _solve_for(options: Options):
-    return jax.jit(lambda params: solve(params, options, throw=False))
+def _solve_for(options: Options, budget: bool = False):
+    return jax.jit(lambda params: solve(params, options, throw=False, budget=budget))
 
 
 @eqx.filter_jit

@@ -122,6 +122,36 @@ def test_failed_solve_raises_not_nan():
     assert not np.isnan(np.asarray(traj.real_com)).any()  # unreached samples are inf, flagged
 
 
+# flexion_fast at K_P = 1e4 N/m needs ~64,000 steps (its MTCs chatter): seconds of solving.
+SLOW = ["--set", "controller.kp=10000.0", "--set", "solver.max_steps=100000"]
+
+
+def test_budget_stops_a_long_solve_and_keeps_what_it_reached(capsys, tmp_path):
+    """`--budget`: one-line message, exit 1, the trajectory up to the stop written, no
+    figures; the API returns the same partial trajectory with the status 'budget'."""
+    out = tmp_path / "out"
+    code, err = _run(
+        capsys, "simulate", "flexion_fast", *SLOW, "--budget", "0.3", "--out", str(out), "-q"
+    )
+    assert code == 1
+    _one_line_error(err, "--budget: the 0.3 s wall-clock budget ran out at t = ")
+    assert sorted(p.name for p in out.iterdir()) == ["summary.json", "trajectory.csv"]
+    info = json.loads((out / "summary.json").read_text())
+    assert info["status"] == "budget" and 0 < info["t_reached"] < 4.0
+    rows = (out / "trajectory.csv").read_text().strip().splitlines()
+    assert float(rows[-1].split(",")[0]) == pytest.approx(info["t_reached"])
+    cfg = jp.load_config("flexion_fast", {"controller.kp": 1e4, "solver.max_steps": 100000})
+    traj = jp.simulate(cfg, throw=False, budget_s=0.3)
+    assert jp.status(traj.stats.result) == "budget"
+    reached = np.isfinite(np.asarray(traj.real_com)).all(axis=1)
+    assert 1 < reached.sum() < len(reached) and reached[: reached.sum()].all()
+    with pytest.raises(jp.SimulationError, match="its wall-clock budget ran out"):
+        jp.simulate(cfg, budget_s=0.3)
+    code, err = _run(capsys, "simulate", "flexion_fast", "--budget", "0", "-q")
+    assert code == 2
+    _one_line_error(err, "--budget: must be > 0 seconds, got 0")
+
+
 def test_simulate_writes_documented_outputs(tmp_path):
     out = tmp_path / "flex"
     assert main(["simulate", FLEX, "--out", str(out), "-q", "--set", "sim.t_end=20.0"]) == 0
