@@ -387,15 +387,25 @@ def bench_gains(args) -> dict:
             steps_median=float(np.median(steps)),
             steps_max=int(steps.max()),
             rerun_members=r.summary["rerun_members"],
+            table={k: np.asarray(v).tolist() for k, v in r.table.items()},
         )
         rows[case] = row
+        kps, rds = grid["controller.kp"], grid["controller.rd"]
+        print(f"\nsteps per member, {case} (* : not ok), K_P down, R_D across")
+        print("K_P \\ R_D " + "".join(f"{v:>9.3g}" for v in rds))
+        for i, kp in enumerate(kps):
+            cells = [
+                f"{steps[i * len(rds) + j]}{'*' if status[i * len(rds) + j] != 'ok' else ''}"
+                for j in range(len(rds))
+            ]
+            print(f"{kp:10.3g} " + "".join(f"{c:>9s}" for c in cells))
         print(
-            f"\ngain range, {case}: {row['ok']}/{row['members']} ok, steps per member median "
+            f"gain range, {case}: {row['ok']}/{row['members']} ok, steps per member median "
             f"{row['steps_median']:.0f}, max {row['steps_max']} "
             f"({row['rerun_members']} re-run)"
         )
         for k, v in row.items():
-            if ":" in k or k.startswith("sweep"):
+            if ":" in k or k.startswith("sweep_s"):
                 print(f"  {k:60s} {v:10.3f}" if isinstance(v, float) else f"  {k:60s} {v:10d}")
     return rows
 

@@ -350,3 +350,44 @@ def test_budget_keeps_the_finished_members(config, table, tmp_path, monkeypatch)
     assert resumed.summary["computed_members"] == 2
     for name, col in table.items():
         np.testing.assert_array_equal(resumed.table[name], col)
+
+
+@pytest.mark.slow  # ~1 min: two sweep compiles
+@pytest.mark.parametrize("case", ["flexion", "adduction"])
+def test_gain_range_solvable(case):
+    """The whole documented gain range (`jaxphal bench --only gains`): every member of the
+    K_P x R_D grid finishes ok at the default tolerances, at most 1.1x the steps of the
+    paper's gains."""
+    from jaxphal.bench import GAIN_GRID
+
+    config = jaxphal.load_config(case, ["sim.energy=false"])
+    paper = int(jaxphal.simulate(config).stats.num_steps)
+    grid = {k: np.geomspace(*v) for k, v in GAIN_GRID.items()}
+    table = sweep(config, grid).table
+    assert (table["status"] == "ok").all(), table["status"]
+    assert table["steps"].max() <= 1.1 * paper, (table["steps"].max(), paper)
+
+
+@pytest.mark.slow  # ~2 min: the reference to t = 12 s
+def test_circumduction_rattle_at_stiff_gains_is_the_models():
+    """Why part of circumduction's gain range costs 100x the paper's gains: with K_P = 1e3
+    N/m and R_D = 1 N s/m the MTCs, the only stiffness and damping of the joint's free
+    axes, ring at ~45 Hz once the motion starts (then tendons go slack and taut thousands
+    of times). The independent reference rings the same way: amplitude of q_SE,1 within 10%
+    over each 0.1 s window from 10.5 to 12 s, so the steps go to the model's own motion."""
+    import reference
+    from conftest import config_path
+
+    overrides = {"controller.kp": 1000.0, "controller.rd": 1.0, "sim.t_end": 12.0}
+    overrides["sim.save_dt"] = 0.0025
+    ours = jaxphal.simulate(jaxphal.load_config("circumduction", overrides))
+    ref = reference.simulate(
+        reference.load(config_path("circumduction"), overrides), 1e-9, 1e-12, "LSODA"
+    )
+    t, q = ref["t"], ref["q_se"][:, 0]
+    ring = []
+    for end in (10.5, 11.0, 11.5, 12.0):
+        w = (t > end - 0.1) & (t <= end + 1e-9)
+        ring.append(np.ptp(q[w]) / 2)
+        np.testing.assert_allclose(np.ptp(np.asarray(ours.q_se)[w, 0]) / 2, ring[-1], rtol=0.1)
+    assert ring[0] > 1e-9 and ring[0] > 5 * ring[-1]  # a nm-scale ringing that decays
