@@ -11,6 +11,8 @@ Keys: `reset(seed=s)` seeds `np_random`, and the episode key is
 
 from __future__ import annotations
 
+import os
+
 import gymnasium as gym
 import jax
 import jax.numpy as jnp
@@ -42,7 +44,26 @@ def _checked(action, shape) -> np.ndarray:
     return np.clip(a, 0.0, 1.0)
 
 
+# The process that first imported this module (a forked child inherits the value).
+_PID = os.getpid()
+
+
+def _refuse_fork() -> None:
+    """A child forked after JAX started its threads deadlocks on its first JAX call (as
+    `gym.make_vec(..., vectorization_mode="async")` does with the default fork context on
+    Linux): refuse with a clear error instead of hanging."""
+    from jax._src import xla_bridge  # no public test for "JAX has started" (jax 0.10)
+
+    if os.getpid() != _PID and xla_bridge.backends_are_initialized():
+        raise RuntimeError(
+            "jaxphal envs cannot run in a process forked after JAX started (it deadlocks); "
+            "use gym.make_vec(..., vectorization_mode='async', "
+            "vector_kwargs={'context': 'spawn'}) or vectorization_mode='vector_entry_point'"
+        )
+
+
 def _make(task: str, params, overrides):
+    _refuse_fork()
     if task not in ENVS:
         raise ValueError(f"task: expected one of {sorted(ENVS)}, got {task!r}")
     env = ENVS[task]()
@@ -80,6 +101,12 @@ class PhalangeGymEnv(gym.Env):
         self.env, self.params = _make(task, params, overrides)
         self.observation_space, self.action_space = _spaces(self.env)
         self.render_mode = render_mode
+        self._compile()
+        self._key = None
+        self.state = None
+        self._renderer = None
+
+    def _compile(self):
         key = jax.random.PRNGKey(0)
         self._reset = _compiled("reset", self.env.reset, (key, self.params), self.env)
         state = jax.eval_shape(self.env.reset, key, self.params)[1]
@@ -87,9 +114,20 @@ class PhalangeGymEnv(gym.Env):
         self._step = _compiled(
             "step", self.env.step_env, (key, state, action, self.params), self.env
         )
-        self._key = None
-        self.state = None
-        self._renderer = None
+
+    def __getstate__(self):
+        """Picklable (for `pickle`, multiprocessing, checkpoints of a whole env): the
+        compiled programs and the renderer stay behind and are rebuilt on unpickling
+        (from the cache of compiled programs: no recompile)."""
+        state = dict(self.__dict__)
+        for name in ("_reset", "_step"):
+            state.pop(name)
+        state["_renderer"] = None
+        return state
+
+    def __setstate__(self, state):
+        self.__dict__.update(state)
+        self._compile()
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)

@@ -479,3 +479,60 @@ def test_obs_layout_names_the_blocks(track):
     r = phys.readout(s.plant, params.physics)
     np.testing.assert_allclose(obs[at["length"]], (r.length - s.rest_length) / _env._LEN)
     np.testing.assert_allclose(obs[at["force"]], r.f_se / params.f_max)
+
+
+def test_gymnasium_env_pickles():
+    """`pickle.dumps(env)` of a made env (wrappers included): the copy carries the
+    episode on exactly (its compiled programs are rebuilt from the cache)."""
+    import pickle
+
+    env = gym.make("jaxphal/PhalangeTrack-v0")
+    env.reset(seed=3)
+    a = np.full(4, 0.2)
+    env.step(a)
+    copy = pickle.loads(pickle.dumps(env))
+    for _ in range(3):
+        o1, r1, *_ = env.step(a)
+        o2, r2, *_ = copy.step(a)
+        np.testing.assert_array_equal(o1, o2)
+        assert r1 == r2
+
+
+ASYNC = """
+import sys
+import gymnasium as gym, numpy as np
+import jaxphal
+
+if __name__ == "__main__":
+    gym.make("jaxphal/PhalangeTrack-v0").reset(seed=0)  # JAX running before the fork
+    kw = {"context": sys.argv[1]} if sys.argv[1] != "fork" else {}
+    v = gym.make_vec("jaxphal/PhalangeTrack-v0", num_envs=2, vectorization_mode="async",
+                     vector_kwargs=kw)
+    obs, _ = v.reset(seed=0)
+    s = gym.make_vec("jaxphal/PhalangeTrack-v0", num_envs=2, vectorization_mode="sync")
+    ref, _ = s.reset(seed=0)
+    assert np.array_equal(obs, ref)
+    print("async ok")
+    v.close()
+"""
+
+
+@pytest.mark.parametrize("context", ["spawn", "fork"])
+def test_async_vector_mode_spawns_or_refuses_fork(context, tmp_path):
+    """Gymnasium's async vector mode works with a spawn context (and matches the sync
+    mode); with the default fork context the workers refuse in one clear line instead of
+    deadlocking in JAX."""
+    import subprocess
+    import sys
+
+    script = tmp_path / "async_probe.py"
+    script.write_text(ASYNC)
+    r = subprocess.run(
+        [sys.executable, str(script), context], capture_output=True, text=True, timeout=300
+    )
+    if context == "spawn":
+        assert r.returncode == 0 and "async ok" in r.stdout, r.stderr[-2000:]
+    else:
+        assert r.returncode != 0
+        assert "cannot run in a process forked after JAX started" in r.stderr
+        assert "vector_kwargs={'context': 'spawn'}" in r.stderr

@@ -23,15 +23,17 @@ ROOT = __import__("pathlib").Path(__file__).resolve().parent.parent
 def short_run(tmp_path_factory):
     out = tmp_path_factory.mktemp("ppo")
     cfg = ppo.PPOConfig(
-        env="PhalangeTrack", total_steps=64 * 32 * 60, num_envs=64, rollout=32, seed=1
+        env="PhalangeTrack", total_steps=64 * 32 * 100, num_envs=64, rollout=32, seed=1
     )
     result = ppo.train(cfg, out, checkpoint_every=20, progress=False, eval_episodes=0)
     return cfg, out, result
 
 
 def test_short_training_improves_return(short_run):
-    """60 iterations (123k env steps): the episode return of the last 10 iterations is
-    far above that of the first 10 (which terminate or wander: tens to hundreds)."""
+    """100 iterations (205k env steps): the episode return of the last 10 iterations is
+    far above that of the first 10 (which terminate or wander: tens to hundreds). (With
+    terminations charged their discounted worst continuation, 60 iterations were not
+    enough: -396 to -262.)"""
     _, out, result = short_run
     ret = np.array([h["episode_return"] for h in result["history"]])
     early, late = np.nanmean(ret[:10]), np.nanmean(ret[-10:])
