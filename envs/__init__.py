@@ -23,10 +23,11 @@ from ._env import (
     PhalangeTrack,
     settle,
 )
-from ._gym import PhalangeGymEnv, PhalangeVectorEnv, reset_key
+from ._gym import PhalangeGymEnv, PhalangeVectorEnv, activation, reset_key
 from ._tasks import KIND_NAMES, Task
 
 __all__ = [
+    "activation",
     "ENVS",
     "IDS",
     "KIND_NAMES",

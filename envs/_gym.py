@@ -2,9 +2,11 @@
 
 Both hold only a PRNG key, the functional env state and the params, and call the
 jitted functional `reset`/`step` (gymnax `wrappers/gym.py` style), so their
-trajectories are the functional env's exactly. Actions: float arrays of shape (4,)
-(or (num_envs, 4)); NaN or inf raises `ValueError`; values outside [0, 1] are clipped
-(the functional env clips the same way). Observations are float64, like the env.
+trajectories are the functional env's exactly. Spaces are the normalised float32 ones
+RL libraries expect: an action x in [-1, 1]^n (n MTUs; (num_envs, n) for the vector
+env) is the activation a = (x + 1) / 2 of the functional env, values outside are
+clipped, NaN or inf raises `ValueError`; observations are the functional env's, cast to
+float32 (every block is O(1), clipped to +-100).
 Keys: `reset(seed=s)` seeds `np_random`, and the episode key is
 `reset_key(np_random)`; the step keys are split from it, so a seed fixes everything.
 """
@@ -30,9 +32,15 @@ def reset_key(np_random: np.random.Generator) -> jax.Array:
 
 
 def _spaces(env):
-    obs = spaces.Box(-OBS_LIMIT, OBS_LIMIT, (env.obs_size,), np.float64)
-    act = spaces.Box(0.0, 1.0, (env.num_actions,), np.float64)
+    obs = spaces.Box(-OBS_LIMIT, OBS_LIMIT, (env.obs_size,), np.float32)
+    act = spaces.Box(-1.0, 1.0, (env.num_actions,), np.float32)
     return obs, act
+
+
+def activation(action) -> np.ndarray:
+    """The functional env's activation a = (x + 1) / 2 in [0, 1] of a Gymnasium action x
+    in [-1, 1] (clipped)."""
+    return np.clip((np.asarray(action, dtype=np.float64) + 1.0) / 2.0, 0.0, 1.0)
 
 
 def _checked(action, shape) -> np.ndarray:
@@ -41,7 +49,11 @@ def _checked(action, shape) -> np.ndarray:
         raise ValueError(f"action: expected shape {shape}, got {a.shape}")
     if not np.isfinite(a).all():
         raise ValueError(f"action: must be finite, got {a.tolist()}")
-    return np.clip(a, 0.0, 1.0)
+    return activation(a)
+
+
+def _obs(x) -> np.ndarray:
+    return np.asarray(x, dtype=np.float32)
 
 
 # The process that first imported this module (a forked child inherits the value).
@@ -133,7 +145,7 @@ class PhalangeGymEnv(gym.Env):
         super().reset(seed=seed)
         self._key, k = jax.random.split(reset_key(self.np_random))
         obs, self.state = self._reset(k, self.params)
-        return np.array(obs), {"t": 0.0}
+        return _obs(obs), {"t": 0.0}
 
     def step(self, action):
         if self.state is None:
@@ -151,7 +163,7 @@ class PhalangeGymEnv(gym.Env):
         }
         if self.render_mode == "human":
             self.render()
-        return np.array(obs), float(reward), bool(term), bool(trunc), info
+        return _obs(obs), float(reward), bool(term), bool(trunc), info
 
     def render(self):
         if self.render_mode is None:
@@ -198,7 +210,7 @@ class PhalangeVectorEnv(VectorEnv):
         reset = jax.vmap(self.env.reset, (0, None))
         self._reset = _compiled("vector_reset", reset, (keys, self.params), self.env, self.num_envs)
         state = jax.eval_shape(reset, keys, self.params)[1]
-        actions = jax.ShapeDtypeStruct(self.action_space.shape, jnp.float64)
+        actions = jax.ShapeDtypeStruct(self.action_space.shape, jnp.float64)  # activations
         self._step = _compiled(
             "vector_step",
             self._step_split,
@@ -219,7 +231,7 @@ class PhalangeVectorEnv(VectorEnv):
         super().reset(seed=seed)
         self._key, k = jax.random.split(reset_key(self.np_random))
         obs, self.state = self._reset(jax.random.split(k, self.num_envs), self.params)
-        return np.array(obs), {}
+        return _obs(obs), {}
 
     def step(self, actions):
         if self.state is None:
@@ -236,7 +248,7 @@ class PhalangeVectorEnv(VectorEnv):
             "_tip_error_mm": every,
             "termination_reason": np.array(info["termination_reason"]),
             "_termination_reason": every,
-            "final_obs": np.array(info["final_observation"]),
+            "final_obs": _obs(info["final_observation"]),
             "_final_obs": done,
         }
-        return np.array(obs), np.array(reward), term, trunc, infos
+        return _obs(obs), np.array(reward), term, trunc, infos

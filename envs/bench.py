@@ -33,7 +33,7 @@ def bench_env(args) -> dict:
     env = gym.make(IDS["PhalangeTrack"])
     env.reset(seed=0)
     n1 = 200
-    acts = rng.uniform(0.05, 0.15, (n1, 4))  # near the pre-tension: long episodes
+    acts = rng.uniform(-0.9, -0.7, (n1, 4))  # activations 0.05-0.15, near the pre-tension
 
     def single():
         for a in acts:
@@ -48,7 +48,7 @@ def bench_env(args) -> dict:
     venv = gym.make_vec(IDS["PhalangeTrack"], num_envs=64, vectorization_mode="vector_entry_point")
     venv.reset(seed=0)
     n2 = 50
-    vacts = rng.uniform(0.05, 0.15, (n2, 64, 4))
+    vacts = rng.uniform(-0.9, -0.7, (n2, 64, 4))
 
     def vector():
         for a in vacts:

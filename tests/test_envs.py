@@ -81,35 +81,51 @@ def test_non_finite_action_raises(bad):
 
 
 def test_out_of_range_actions_are_clipped():
+    """Gymnasium actions live in [-1, 1] (activation (x + 1) / 2); beyond, they clip."""
     env = envs.PhalangeGymEnv()
     a_obs = [env.reset(seed=1)[0]] + [
-        env.step(np.array([2.0, -1.0, 0.5, 7.0]))[0] for _ in range(3)
+        env.step(np.array([3.0, -2.0, 0.5, 7.0]))[0] for _ in range(3)
     ]
-    b_obs = [env.reset(seed=1)[0]] + [env.step(np.array([1.0, 0.0, 0.5, 1.0]))[0] for _ in range(3)]
+    b_obs = [env.reset(seed=1)[0]] + [
+        env.step(np.array([1.0, -1.0, 0.5, 1.0]))[0] for _ in range(3)
+    ]
     assert all(np.array_equal(x, y) for x, y in zip(a_obs, b_obs, strict=True))
-    assert np.array_equal(a_obs[-1][42:46], [1.0, 0.0, 0.5, 1.0])  # the applied action
+    assert np.array_equal(a_obs[-1][42:46], [1.0, 0.0, 0.75, 1.0])  # the applied activation
+
+
+def test_spaces_are_normalised_float32():
+    """What RL libraries expect (SB3's checker warns on anything else): actions in
+    [-1, 1], float32 actions and observations."""
+    env = gym.make(envs.IDS["PhalangeTrack"])
+    assert env.action_space == gym.spaces.Box(-1.0, 1.0, (4,), np.float32)
+    assert env.observation_space.dtype == np.float32
+    obs, _ = env.reset(seed=0)
+    assert obs.dtype == np.float32 and env.observation_space.contains(obs)
+    obs, *_ = env.step(env.action_space.sample())
+    assert obs.dtype == np.float32 and env.observation_space.contains(obs)
 
 
 def test_gymnasium_matches_functional(track):
     """Same seed and actions: the adapter's trajectory is the functional env's, bitwise."""
     params = track.default_params
-    acts = np.random.default_rng(1).uniform(0.0, 0.25, (30, 4))
+    acts = np.random.default_rng(1).uniform(-1.0, -0.5, (30, 4))  # activations 0-0.25
     env = envs.PhalangeGymEnv("PhalangeTrack", params=params)
     gym_obs, _ = env.reset(seed=11)
-    gym_rows = [gym_obs]
+    gym_rows = [(gym_obs, ())]
     for a in acts:
         o, r, term, trunc, _ = env.step(a)
-        gym_rows.append(np.append(o, [r, term, trunc]))
+        gym_rows.append((o, (r, term, trunc)))
 
     key, k = jax.random.split(envs.reset_key(np.random.default_rng(11)))
     obs, state = jax.jit(track.reset)(k, params)
-    rows = [np.asarray(obs)]
+    rows = [(np.asarray(obs, np.float32), ())]
     step = jax.jit(track.step_env)
     for a in acts:
         key, k = jax.random.split(key)
-        obs, state, r, term, trunc, _ = step(k, state, jnp.asarray(a), params)
-        rows.append(np.append(np.asarray(obs), [float(r), bool(term), bool(trunc)]))
-    assert all(np.array_equal(x, y) for x, y in zip(gym_rows, rows, strict=True))
+        obs, state, r, term, trunc, _ = step(k, state, jnp.asarray(envs.activation(a)), params)
+        rows.append((np.asarray(obs, np.float32), (float(r), bool(term), bool(trunc))))
+    for (o1, x1), (o2, x2) in zip(gym_rows, rows, strict=True):
+        assert np.array_equal(o1, o2) and x1 == x2
 
 
 def test_vector_env_matches_functional_and_autoresets(track):
@@ -125,13 +141,13 @@ def test_vector_env_matches_functional_and_autoresets(track):
     )
     key, k = jax.random.split(envs.reset_key(np.random.default_rng(5)))
     f_obs, state = jax.jit(jax.vmap(track.reset, (0, None)))(jax.random.split(k, n), params)
-    assert np.array_equal(obs, np.asarray(f_obs))
+    assert np.array_equal(obs, np.asarray(f_obs, np.float32))
     # Short horizon via params: every env truncates at step 5 and resets in the same step.
     short = eqx.tree_at(lambda p: p.horizon, params, jnp.asarray(0.05))
     venv = envs.PhalangeVectorEnv(n, params=short)
     venv.reset(seed=5)
     for _ in range(5):
-        obs, rew, term, trunc, info = venv.step(np.full((n, 4), 0.1))
+        obs, rew, term, trunc, info = venv.step(np.full((n, 4), -0.8))  # a = 0.1
     assert trunc.all() and not term.any()
     assert info["_final_obs"].all()
     assert np.allclose(info["final_obs"][:, -1], 1.0)  # phase t / horizon of the last obs
