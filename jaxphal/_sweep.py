@@ -219,10 +219,9 @@ def sweep(
     `max_steps // 8` steps, within [2000, 20000] (several times what the paper's cases
     need), and the members that spend them are re-run together with the full `max_steps`
     after the first pass (`summary["rerun_members"]`; a second compile, made only when
-    needed). With
-    `budget_s`, no chunk starts once that many seconds of solving have passed (`chunk`
-    sets the granularity): finished members are kept, the others get the status
-    `not_run`, and `resume=True` completes the sweep later.
+    needed). With `budget_s` (one process), no chunk starts once that many seconds of
+    solving have passed (`chunk` sets the granularity): finished members are kept, the
+    others get the status `not_run`, and `resume=True` completes the sweep later.
     """
     from tqdm import tqdm
 
@@ -261,6 +260,8 @@ def sweep(
     n_chunks = math.ceil(n / size)
     if budget_s is not None and not budget_s > 0:
         raise ConfigError(f"--budget: must be > 0 seconds, got {budget_s}")
+    if budget_s is not None and jax.process_count() > 1:  # their clocks would disagree
+        raise ConfigError("--budget: not with several processes; use --resume in chunks")
     chunk_dir = None
     if out is not None:
         out = Path(out)
