@@ -24,10 +24,12 @@ from ._env import (
     settle,
 )
 from ._gym import PhalangeGymEnv, PhalangeVectorEnv, activation, reset_key
+from ._gymnax import as_gymnax
 from ._tasks import KIND_NAMES, Task
 
 __all__ = [
     "activation",
+    "as_gymnax",
     "ENVS",
     "IDS",
     "KIND_NAMES",

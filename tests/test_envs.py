@@ -552,3 +552,34 @@ def test_async_vector_mode_spawns_or_refuses_fork(context, tmp_path):
         assert r.returncode != 0
         assert "cannot run in a process forked after JAX started" in r.stderr
         assert "vector_kwargs={'context': 'spawn'}" in r.stderr
+
+
+def test_gymnax_adapter_runs_in_gymnax_wrappers():
+    """`envs.as_gymnax`: gymnax's LogWrapper and FlattenObservationWrapper in a jitted
+    `lax.scan` (a float32 carry, with float64 on for the process), GymnaxToGymWrapper and
+    GymnaxToVectorGymWrapper; one 6 s episode ends by truncation after 600 steps."""
+    pytest.importorskip(
+        "gymnax", reason="gymnax is optional (gymnax 1.1 pins gymnasium < 1.4; not in CI)"
+    )
+    from gymnax.wrappers.gym import GymnaxToGymWrapper, GymnaxToVectorGymWrapper
+    from gymnax.wrappers.purerl import FlattenObservationWrapper, LogWrapper
+
+    env = envs.as_gymnax(envs.PhalangeTrack())
+    params = env.default_params
+    assert env.observation_space(params).shape == (envs.OBS_SIZE,)
+    w = LogWrapper(FlattenObservationWrapper(env))
+    carry = w.reset(jax.random.PRNGKey(0), params)
+
+    def body(c, k):
+        obs, state, r, term, trunc, info = w.step(k, c[1], jnp.full(4, 0.1, jnp.float32), params)
+        return (obs, state), (r, trunc, info["returned_episode"])
+
+    keys = jax.random.split(jax.random.PRNGKey(1), 700)
+    (obs, _), (r, trunc, ended) = jax.jit(lambda c: jax.lax.scan(body, c, keys))(carry)
+    assert obs.dtype == r.dtype == jnp.float32
+    assert np.nonzero(np.asarray(ended))[0].tolist() == [599] and bool(trunc[599])
+    g = GymnaxToGymWrapper(env, params)
+    assert g.reset(seed=0)[0].shape == (envs.OBS_SIZE,)
+    v = GymnaxToVectorGymWrapper(env, num_envs=3, params=params)
+    v.reset(seed=0)
+    assert v.step(np.full((3, 4), 0.1))[0].shape == (3, envs.OBS_SIZE)
