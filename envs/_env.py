@@ -346,13 +346,13 @@ class PhalangeEnv:
         """
         ph = params.physics.phalange
         r = phys.readout(state.plant, params.physics)
-        up = ph.tip
+        up = ph.rest_bases()[-1] + ph.tip[-1]  # the tip at rest
         want, want_vel = tasks.desired(state.task, state.t, ph.length)
         preview = [tasks.desired(state.task, state.t + d, ph.length)[0] for d in PREVIEW]
         parts = [
-            r.rot[:, 0],
-            r.rot[:, 1],
-            r.omega / _OMEGA,
+            r.rot[..., :, 0].ravel(),
+            r.rot[..., :, 1].ravel(),
+            r.omega.ravel() / _OMEGA,
             (r.tip - up) / _POS,
             r.tip_vel / _VEL,
             (r.length - state.rest_length) / _LEN,

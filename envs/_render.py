@@ -33,7 +33,7 @@ class Renderer:
     def draw(self, env, state, params):
         ph = params.physics
         r = phys.readout(state.plant, ph)
-        base, tip = np.asarray(r.base), np.asarray(r.tip)
+        base, tip = np.asarray(r.base)[0], np.asarray(r.tip)
         ins, org = np.asarray(r.insertion), np.asarray(ph.mtu.origins)
         force = np.asarray(r.f_se) / float(params.f_max)
         length = float(ph.phalange.length)

@@ -78,18 +78,42 @@ def use_cpu_devices(n: int | None) -> None:
 
 
 def trajectory_table(traj) -> tuple[list[str], list]:
-    """Column names and rows of `trajectory.csv` (SI units, one row per saved time)."""
+    """Column names and rows of `trajectory.csv` (SI units, one row per saved time).
+    Per-segment values of a chain are named `<name>_<segment>_<axis>` (segments
+    numbered from 1); one segment keeps `<name>_<axis>`."""
     import numpy as np
 
     n = traj.q_se.shape[1]
+    n_seg = traj.real_com.shape[1]
     cols: list[tuple[str, np.ndarray]] = [("t", traj.t)]
-    for name in ("real_com", "virtual_com", "real_tip", "virtual_tip"):
-        cols += [(f"{name}_{a}", getattr(traj, name)[:, k]) for k, a in enumerate("xyz")]
+
+    def xyz(name, x):
+        return [(f"{name}_{a}", x[:, k]) for k, a in enumerate("xyz")]
+
+    def per_segment(name, x):
+        if n_seg == 1:
+            return xyz(name, x[:, 0])
+        return [c for s in range(n_seg) for c in xyz(f"{name}_{s + 1}", x[:, s])]
+
+    for name in ("real_com", "virtual_com"):
+        cols += per_segment(name, getattr(traj, name))
+    for name in ("real_tip", "virtual_tip"):
+        cols += xyz(name, getattr(traj, name))
+    if n_seg > 1:
+        for name in ("real_segment_tip", "virtual_segment_tip"):
+            cols += per_segment(name, getattr(traj, name))
     for name in ("q_se", "q_pe", "f_se", "f_pe", "f_cf", "eps", "f_de", "tendon_length"):
         cols += [(f"{name}_{i + 1}", getattr(traj, name)[:, i]) for i in range(n)]
-    cols.append(("desired_angle", traj.desired_angle))
-    for name in ("desired_tip", "real_angle", "virtual_angle"):
-        cols += [(f"{name}_{a}", getattr(traj, name)[:, k]) for k, a in enumerate("xyz")]
+    if traj.desired_angle.ndim == 1:
+        cols.append(("desired_angle", traj.desired_angle))
+    else:
+        cols += per_segment(
+            "desired_angle", np.broadcast_to(traj.desired_angle, traj.real_angle.shape)
+        )
+    if traj.desired_tip is not None:
+        cols += xyz("desired_tip", traj.desired_tip)
+    for name in ("real_angle", "virtual_angle"):
+        cols += per_segment(name, getattr(traj, name))
     if traj.energy is not None:
         cols.append(("energy_residual", traj.energy.residual))
     return [c[0] for c in cols], np.column_stack([np.asarray(c[1]) for c in cols])
@@ -103,9 +127,13 @@ def _summary_values(traj) -> dict:
 
     out = {
         "tracking_rms_mm": m.tracking_rms_mm(traj),
-        "tracking_max_mm": jnp.max(jnp.linalg.norm(traj.real_com - traj.virtual_com, axis=1)) * 1e3,
-        "tip_rms_mm": m.tip_rms_mm(traj),
-        "tip_max_mm": m.tip_max_mm(traj),
+        "tracking_max_mm": m.tracking_max_mm(traj),
+    }
+    if traj.desired_tip is not None:
+        out.update(tip_rms_mm=m.tip_rms_mm(traj), tip_max_mm=m.tip_max_mm(traj))
+    else:
+        out.update(angle_rms_deg=m.angle_rms_deg(traj), angle_max_deg=m.angle_max_deg(traj))
+    out |= {
         "f_se_peak_n": m.peak_force(traj),
         "f_se_min_n": m.min_force(traj),
         "f_cf_peak_n": jnp.max(traj.f_cf, axis=0),
@@ -210,7 +238,7 @@ def cmd_simulate(args) -> int:
         check(traj)
     traj = jax.tree_util.tree_map(np.asarray, traj)
     if stopped:  # keep the samples reached (at least t = 0), no figures
-        reached = np.isfinite(traj.real_com).all(axis=1) & np.isfinite(traj.q_se).all(axis=1)
+        reached = np.isfinite(traj.real_tip).all(axis=1) & np.isfinite(traj.q_se).all(axis=1)
         traj = jax.tree_util.tree_map(
             lambda x: x[reached] if x.shape[:1] == reached.shape else x, traj
         )

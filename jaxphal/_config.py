@@ -22,7 +22,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._params import MTU, Command, Config, Controller, Drive, Joint, Options, Params, Path, Phalange
-from ._paths import KINDS
+from ._paths import JOINT_KINDS, KINDS, TIP_KINDS
 
 
 class ConfigError(ValueError):
@@ -31,7 +31,11 @@ class ConfigError(ValueError):
 
 @dataclasses.dataclass(frozen=True)
 class Spec:
-    kind: str  # "float" | "vec3" | "points" | "int" | "bool" | "choice"
+    # "float" | "vec3" | "points" | "int" | "bool" | "choice", and for chains:
+    # "floats" (a number, or one per segment), "vec3s" ([x, y, z], or one per segment),
+    # "ints", "strings", "paths" (per MTU, a list of [x, y, z]), "int_paths" (per MTU,
+    # a list of ints)
+    kind: str
     unit: str
     doc: str
     check: str = ""  # "" | ">0" | ">=0"
@@ -39,9 +43,10 @@ class Spec:
     default: Any = None  # None: required
     limit: float | None = None  # |value| <= limit (an upper bound where check is ">0")
     limit_text: str = ""  # how messages name the limit, e.g. "pi/2"
+    empty: bool = False  # a required list that may be empty (no MTUs)
 
 
-_RR = ("flexion", "adduction")  # rest-to-rest kinds
+_RR = ("flexion", "adduction")  # rest-to-rest tip kinds
 _MAX_RTOL, _MAX_ATOL, _MAX_STEPS = 1e-2, 1e-3, 1_000_000
 # Saved output: a `Trajectory` holds 195 float64 per saved sample with the energy ledger
 # (157 without; measured with `jax.tree_util.tree_leaves`): ~200 as a round figure.
@@ -49,19 +54,43 @@ _SAMPLE_BYTES = 200 * 8
 _MAX_SAVE_BYTES = 2 * 2**30
 SCHEMA: dict[str, dict[str, Spec]] = {
     "phalange": {
-        "length": Spec("float", "m", "length l", ">0"),
-        "radius": Spec("float", "m", "radius r", ">0"),
-        "mass": Spec("float", "kg", "mass m", ">0"),
+        "length": Spec("floats", "m", "length l", ">0"),
+        "radius": Spec("floats", "m", "radius r", ">0"),
+        "mass": Spec("floats", "kg", "mass m", ">0"),
+        "parent": Spec(
+            "ints", "", "parent of each segment (-1: the ground), default a chain", default=()
+        ),
+        "names": Spec("strings", "", "segment names", default=()),
+        "base": Spec(
+            "vec3",
+            "m",
+            "ground anchor of ground-parented segments, inertial frame",
+            default=(0.0, 0.0, 0.0),
+        ),
     },
     "joint": {
-        "kt": Spec("vec3", "N/m", "translational stiffness K_t, inertial x y z", ">=0"),
-        "rt": Spec("vec3", "N s/m", "translational damping R_t, inertial x y z", ">=0"),
-        "kr": Spec("vec3", "N m/rad", "rotational stiffness K_r, body x y z", ">=0"),
-        "rr": Spec("vec3", "N m s/rad", "rotational damping R_r, body x y z", ">=0"),
+        "kt": Spec("vec3s", "N/m", "translational stiffness K_t, inertial x y z", ">=0"),
+        "rt": Spec("vec3s", "N s/m", "translational damping R_t, inertial x y z", ">=0"),
+        "kr": Spec("vec3s", "N m/rad", "rotational stiffness K_r, body x y z", ">=0"),
+        "rr": Spec("vec3s", "N m s/rad", "rotational damping R_r, body x y z", ">=0"),
     },
     "drive": {
-        "kd": Spec("float", "N/m", "tip drive stiffness K_d", ">0"),
-        "rd": Spec("float", "N s/m", "tip drive damping R_d", ">=0"),
+        "kd": Spec("float", "N/m", "tip drive stiffness K_d", ">0", choices=TIP_KINDS),
+        "rd": Spec("float", "N s/m", "tip drive damping R_d", ">=0", choices=TIP_KINDS),
+        "kr": Spec(
+            "vec3s",
+            "N m/rad",
+            "joint drive stiffness K_dr, body x y z",
+            ">0",
+            choices=JOINT_KINDS,
+        ),
+        "rr": Spec(
+            "vec3s",
+            "N m s/rad",
+            "joint drive damping R_dr, body x y z",
+            ">=0",
+            choices=JOINT_KINDS,
+        ),
     },
     "controller": {
         "kp": Spec("float", "N/m", "MTC proportional gain K_P", ">=0"),
@@ -76,8 +105,26 @@ SCHEMA: dict[str, dict[str, Spec]] = {
         "pe_b": Spec("float", "-", "PE exponent b", ">0"),
         "rest_length": Spec("float", "m", "muscle rest length L0", ">0"),
         "free_mass": Spec("float", "kg", "free-end point mass delta m", ">0"),
-        "insertions": Spec("points", "m", "insertions P_i, phalange body coordinates"),
-        "origins": Spec("points", "m", "origins H_i, inertial frame"),
+        "insertions": Spec(
+            "points", "m", "insertions P_i, body coordinates of insertion_segment", empty=True
+        ),
+        "origins": Spec(
+            "points", "m", "origins H_i, body coordinates of origin_segment", empty=True
+        ),
+        "origin_segment": Spec(
+            "ints", "", "segment of each origin (-1: the ground, inertial frame)", default=()
+        ),
+        "insertion_segment": Spec(
+            "ints", "", "segment of each insertion (default: the last)", default=()
+        ),
+        "via": Spec(
+            "paths",
+            "m",
+            "per MTU, via points from origin to insertion, body coordinates",
+            default=(),
+        ),
+        "via_segment": Spec("int_paths", "", "per MTU, the segment of each via point", default=()),
+        "names": Spec("strings", "", "MTU names", default=()),
     },
     "trajectory": {
         "kind": Spec("choice", "", "desired motion", choices=KINDS),
@@ -90,9 +137,21 @@ SCHEMA: dict[str, dict[str, Spec]] = {
             limit=math.pi / 2,  # the joint's range
             limit_text="pi/2 rad (the joint's range)",
         ),
-        "rise": Spec("float", "s", "duration of the outward motion", ">0", choices=_RR),
-        "dwell": Spec("float", "s", "hold at the amplitude", ">=0", choices=_RR),
-        "fall": Spec("float", "s", "duration of the return", ">0", choices=_RR),
+        "rise": Spec(
+            "float", "s", "duration of the outward motion", ">0", choices=(*_RR, "joints")
+        ),
+        "dwell": Spec("float", "s", "hold at the amplitude", ">=0", choices=(*_RR, "joints")),
+        "fall": Spec("float", "s", "duration of the return", ">0", choices=(*_RR, "joints")),
+        "angles": Spec(
+            "vec3s",
+            "rad",
+            "joint angle amplitudes A_k, body x y z per joint",
+            choices=JOINT_KINDS,
+            limit=math.pi / 2,
+            limit_text="pi/2 rad (the joint's range)",
+        ),
+        "phase": Spec("vec3s", "rad", "phases per joint, body x y z", choices=("periodic",)),
+        "frequency": Spec("float", "Hz", "frequency f", ">0", choices=("periodic",)),
         "radius": Spec("float", "m", "circle radius r_c", ">0", choices=("circumduction",)),
         "rpm": Spec("float", "rev/min", "circling speed N", ">0", choices=("circumduction",)),
     },
@@ -172,7 +231,18 @@ SCHEMA: dict[str, dict[str, Spec]] = {
     },
 }
 # Values kept unused by the other trajectory kinds (they still live in `Path`).
-_PATH_FILLER = {"amplitude": 0.0, "rise": 1.0, "dwell": 0.0, "fall": 1.0, "radius": 1.0, "rpm": 1.0}
+_PATH_FILLER = {
+    "amplitude": 0.0,
+    "rise": 1.0,
+    "dwell": 0.0,
+    "fall": 1.0,
+    "radius": 1.0,
+    "rpm": 1.0,
+    "angles": (0.0, 0.0, 0.0),
+    "phase": (0.0, 0.0, 0.0),
+    "frequency": 1.0,
+}
+_DRIVE_FILLER = {"kd": 1.0, "rd": 0.0, "kr": (0.0, 0.0, 0.0), "rr": (0.0, 0.0, 0.0)}
 _MIN_TENDON = 1e-9  # [m] an origin closer than this to its insertion is degenerate
 _ON_BONE = 1e-9  # [m] how far outside the phalange's cylinder an insertion may round
 
@@ -206,18 +276,60 @@ def _vector(key: str, v: Any, spec: Spec) -> list[float]:
     return [_number(f"{key}[{i}]", x, spec) for i, x in enumerate(v)]
 
 
+def _list(key: str, v: Any, what: str) -> list:
+    if not isinstance(v, list | tuple):
+        raise ConfigError(f"{key}: expected a list of {what}, got {v!r}")
+    return list(v)
+
+
+def _int(key: str, v: Any) -> int:
+    if isinstance(v, bool) or not isinstance(v, int):
+        raise ConfigError(f"{key}: expected an integer, got {type(v).__name__} {v!r}")
+    return v
+
+
 def _value(key: str, v: Any, spec: Spec) -> Any:
     if spec.kind == "float":
         return _number(key, v, spec)
+    if spec.kind == "floats":  # one number, or one per segment
+        if isinstance(v, list | tuple):
+            if not v:
+                raise ConfigError(f"{key}: expected a number or one number per segment, got []")
+            return [_number(f"{key}[{i}]", x, spec) for i, x in enumerate(v)]
+        return _number(key, v, spec)
     if spec.kind == "vec3":
         return _vector(key, v, spec)
+    if spec.kind == "vec3s":  # [x, y, z], or one per segment
+        if isinstance(v, list | tuple) and v and all(isinstance(x, list | tuple) for x in v):
+            return [_vector(f"{key}[{i}]", x, spec) for i, x in enumerate(v)]
+        return _vector(key, v, spec)
     if spec.kind == "points":
-        if not isinstance(v, list | tuple) or (not v and spec.default is None):
+        if not isinstance(v, list | tuple) or (not v and spec.default is None and not spec.empty):
             raise ConfigError(f"{key}: expected a non-empty list of [x, y, z] points, got {v!r}")
         return [_vector(f"{key}[{i}]", p, spec) for i, p in enumerate(v)]
+    if spec.kind == "paths":
+        return [
+            [
+                _vector(f"{key}[{i}][{j}]", p, spec)
+                for j, p in enumerate(_list(f"{key}[{i}]", q, "points"))
+            ]
+            for i, q in enumerate(_list(key, v, "lists of [x, y, z] points, one per MTU"))
+        ]
+    if spec.kind == "ints":
+        return [_int(f"{key}[{i}]", x) for i, x in enumerate(_list(key, v, "integers"))]
+    if spec.kind == "int_paths":
+        return [
+            [_int(f"{key}[{i}][{j}]", x) for j, x in enumerate(_list(f"{key}[{i}]", q, "integers"))]
+            for i, q in enumerate(_list(key, v, "lists of integers, one per MTU"))
+        ]
+    if spec.kind == "strings":
+        out = _list(key, v, "strings")
+        for i, x in enumerate(out):
+            if not isinstance(x, str):
+                raise ConfigError(f"{key}[{i}]: expected a string, got {x!r}")
+        return out
     if spec.kind == "int":
-        if isinstance(v, bool) or not isinstance(v, int):
-            raise ConfigError(f"{key}: expected an integer, got {type(v).__name__} {v!r}")
+        _int(key, v)
         _bounds(key, v, spec)
         return v
     if spec.kind == "bool":
@@ -272,26 +384,145 @@ def validate(raw: Mapping[str, Any]) -> dict[str, dict[str, Any]]:
 _NO_STAGE_SOLVES = ("rodas4", "tsit5", "dopri5", "dopri8")
 
 
-def _cross_checks(c: dict) -> None:
-    ins, org = np.array(c["mtu"]["insertions"]), np.array(c["mtu"]["origins"])
-    if ins.shape != org.shape:
-        raise ConfigError(
-            f"mtu.origins: {len(org)} origins for {len(ins)} insertions; need one per MTU"
-        )
+def _per_segment(c: dict) -> int:
+    """Check every per-segment value against the number of segments N; return N."""
     ph = c["phalange"]
-    for i, p in enumerate(ins):  # on or in the bone: 0 <= y <= l, |(x, z)| <= r
-        radial = math.hypot(p[0], p[2])
-        if not (-_ON_BONE <= p[1] <= ph["length"] + _ON_BONE and radial <= ph["radius"] + _ON_BONE):
+    n = len(ph["length"]) if isinstance(ph["length"], list) else 1
+    for key in ("radius", "mass"):
+        v = ph[key]
+        if isinstance(v, list) and len(v) != n:
             raise ConfigError(
-                f"mtu.insertions[{i}]: {list(map(float, p))} is off the phalange (need "
-                f"0 <= y <= length = {ph['length']} and sqrt(x^2 + z^2) <= radius = "
-                f"{ph['radius']} m, body coordinates)"
+                f"phalange.{key}: {len(v)} values for {n} segments (phalange.length); give "
+                "one per segment or a single value"
             )
-    for i, (p, h) in enumerate(zip(ins, org)):
-        if np.linalg.norm(h - p) < _MIN_TENDON:  # body frame = {0} at t = 0
+    for section, key in (
+        ("joint", "kt"),
+        ("joint", "rt"),
+        ("joint", "kr"),
+        ("joint", "rr"),
+        ("drive", "kr"),
+        ("drive", "rr"),
+        ("trajectory", "angles"),
+        ("trajectory", "phase"),
+    ):
+        v = c[section].get(key)
+        if isinstance(v, list) and v and isinstance(v[0], list) and len(v) != n:
             raise ConfigError(
-                f"mtu.origins[{i}]: coincides with mtu.insertions[{i}] (zero-length tendon)"
+                f"{section}.{key}: {len(v)} rows for {n} segments (phalange.length); give "
+                "one [x, y, z] per segment or a single one"
             )
+    if ph["names"] and len(ph["names"]) != n:
+        raise ConfigError(f"phalange.names: {len(ph['names'])} names for {n} segments")
+    if not ph["parent"]:
+        ph["parent"] = list(range(-1, n - 1))
+    if len(ph["parent"]) != n:
+        raise ConfigError(f"phalange.parent: {len(ph['parent'])} parents for {n} segments")
+    for k, p in enumerate(ph["parent"]):
+        if not -1 <= p < k:
+            raise ConfigError(
+                f"phalange.parent[{k}]: must be -1 (the ground) or an earlier segment "
+                f"(0..{k - 1}; a later one or itself would make a cycle), got {p}"
+            )
+    return n
+
+
+def _ancestors(parent, s: int) -> list[int]:
+    """s, its parent, ..., the ground (-1)."""
+    out = [s]
+    while s >= 0:
+        s = parent[s]
+        out.append(s)
+    return out
+
+
+def _mtu_paths(c: dict, n_seg: int) -> None:
+    """MTU counts, segments and path geometry (docs/model.md Sec. 11); fills defaults."""
+    mu, ph = c["mtu"], c["phalange"]
+    ins, org = mu["insertions"], mu["origins"]
+    n = len(ins)
+    if len(org) != n:
+        raise ConfigError(
+            f"mtu.insertions, mtu.origins: {n} insertions for {len(org)} origins; need one "
+            "of each per MTU"
+        )
+    defaults = {
+        "origin_segment": [-1] * n,
+        "insertion_segment": [n_seg - 1] * n,
+        "via": [[] for _ in range(n)],
+    }
+    for key, value in defaults.items():
+        if not mu[key]:
+            mu[key] = value
+    if not mu["via_segment"] and not any(mu["via"]):
+        mu["via_segment"] = [[] for _ in range(n)]
+    for key in ("origin_segment", "insertion_segment", "via", "via_segment", "names"):
+        if mu[key] and len(mu[key]) != n:
+            raise ConfigError(f"mtu.{key}: {len(mu[key])} entries for {n} MTUs (mtu.insertions)")
+    for i in range(n):
+        if len(mu["via_segment"][i]) != len(mu["via"][i]):
+            raise ConfigError(
+                f"mtu.via_segment[{i}]: {len(mu['via_segment'][i])} segments for "
+                f"{len(mu['via'][i])} via points (mtu.via[{i}])"
+            )
+    parent = ph["parent"]
+    for key, low in (("origin_segment", -1), ("insertion_segment", 0)):
+        for i, s in enumerate(mu[key]):
+            if not low <= s < n_seg:
+                raise ConfigError(
+                    f"mtu.{key}[{i}]: must be {low}..{n_seg - 1}"
+                    f"{' (-1: the ground)' if low < 0 else ''}, got {s}"
+                )
+    lengths = np.broadcast_to(np.asarray(ph["length"], float), (n_seg,))
+    radii = np.broadcast_to(np.asarray(ph["radius"], float), (n_seg,))
+    bases = []
+    for p in parent:
+        bases.append(np.asarray(ph["base"], float) if p < 0 else bases[p] + [0, lengths[p], 0])
+    for i in range(n):
+        a, b = (
+            _ancestors(parent, mu["origin_segment"][i]),
+            _ancestors(parent, mu["insertion_segment"][i]),
+        )
+        common = next(x for x in a if x in b)
+        reach = set(a[: a.index(common) + 1] + b[: b.index(common) + 1])
+        for j, s in enumerate(mu["via_segment"][i]):
+            if not -1 <= s < n_seg or s not in reach:
+                raise ConfigError(
+                    f"mtu.via_segment[{i}][{j}]: segment {s} is not on MTU {i}'s path "
+                    f"(segments {sorted(reach)} from its origin to its insertion, -1: the ground)"
+                )
+        p = ins[i]
+        k = mu["insertion_segment"][i]
+        radial = math.hypot(p[0], p[2])  # on or in the bone: 0 <= y <= l, |(x, z)| <= r
+        if not (-_ON_BONE <= p[1] <= lengths[k] + _ON_BONE and radial <= radii[k] + _ON_BONE):
+            raise ConfigError(
+                f"mtu.insertions[{i}]: {list(map(float, p))} is off "
+                f"{'the phalange' if n_seg == 1 else f'segment {k}'} (need "
+                f"0 <= y <= length = {lengths[k]} and sqrt(x^2 + z^2) <= radius = "
+                f"{radii[k]} m, body coordinates)"
+            )
+        segs = [mu["origin_segment"][i], *mu["via_segment"][i], k]
+        pts = [org[i], *mu["via"][i], p]
+        at_rest = [np.asarray(q, float) + (bases[s] if s >= 0 else 0.0) for q, s in zip(pts, segs)]
+        names = [
+            f"mtu.origins[{i}]",
+            *(f"mtu.via[{i}][{j}]" for j in range(len(segs) - 2)),
+            f"mtu.insertions[{i}]",
+        ]
+        for j in range(len(pts) - 1):
+            if np.linalg.norm(at_rest[j + 1] - at_rest[j]) < _MIN_TENDON:
+                raise ConfigError(
+                    f"{names[j + 1]}: coincides with {names[j]} at rest (a zero-length tendon leg)"
+                )
+
+
+def _cross_checks(c: dict) -> None:
+    n_seg = _per_segment(c)
+    _mtu_paths(c, n_seg)
+    kind = c["trajectory"]["kind"]
+    if c["command"]["offsets"] and kind not in TIP_KINDS:
+        raise ConfigError(
+            f"command.offsets: offsets the tip path, which trajectory.kind = {kind!r} has not"
+        )
     sim = c["sim"]
     if sim["save_dt"] > sim["t_end"]:
         raise ConfigError(
@@ -376,17 +607,42 @@ def case_path(case: str | os.PathLike) -> pathlib.Path:
     raise ConfigError(f"{case}: no such config file or case; cases: {', '.join(case_names())}")
 
 
-def read_toml(path: str | os.PathLike) -> dict:
+def read_toml(path: str | os.PathLike, _seen: tuple = ()) -> dict:
+    """The TOML file of `path` (see `case_path`) as a dict. A top-level
+    `extends = "other"` (a shipped case's name, or a file relative to this one) takes
+    every value of that config and replaces those this file gives, key by key; a
+    `[trajectory]` given replaces the other's whole (a motion is one unit)."""
     path = case_path(path)
     try:
         with open(path, "rb") as f:
-            return tomllib.load(f)
+            raw = tomllib.load(f)
     except FileNotFoundError:
         raise ConfigError(f"{path}: no such config file") from None
     except IsADirectoryError:
         raise ConfigError(f"{path}: is a directory, not a config file") from None
     except tomllib.TOMLDecodeError as e:
         raise ConfigError(f"{path}: invalid TOML: {e}") from None
+    base = raw.pop("extends", None)
+    if base is None:
+        return raw
+    if not isinstance(base, str):
+        raise ConfigError(f"{path}: extends: expected a case name or file, got {base!r}")
+    local = path.parent / base
+    target = local if local.suffix == ".toml" and local.exists() else base
+    key = str(case_path(target).resolve())
+    if key in _seen or key == str(path.resolve()):
+        raise ConfigError(f"{path}: extends: {base!r} extends this file again (a cycle)")
+    merged = read_toml(target, (*_seen, str(path.resolve())))
+    for section, values in raw.items():
+        if (
+            section != "trajectory"
+            and isinstance(values, dict)
+            and isinstance(merged.get(section), dict)
+        ):
+            merged[section] = {**merged[section], **values}
+        else:
+            merged[section] = values
+    return merged
 
 
 def from_dict(raw: Mapping[str, Any]) -> Config:
@@ -395,22 +651,38 @@ def from_dict(raw: Mapping[str, Any]) -> Config:
     f = lambda x: jnp.asarray(x, dtype=jnp.float64)  # noqa: E731
     ph, jt, dr, ct, mu, tr, sim, cmd, so = (c[s] for s in SCHEMA)
     path = {**_PATH_FILLER, **tr}
+    drive = {**_DRIVE_FILLER, **dr}
+    n_via = max(map(len, mu["via"]), default=0)
+    via = np.zeros((len(mu["via"]), n_via, 3))
+    for i, points in enumerate(mu["via"]):
+        if points:
+            via[i, : len(points)] = points
     params = Params(
-        phalange=Phalange(f(ph["length"]), f(ph["radius"]), f(ph["mass"])),
+        phalange=Phalange(
+            f(ph["length"]),
+            f(ph["radius"]),
+            f(ph["mass"]),
+            f(ph["base"]),
+            parent=tuple(ph["parent"]),
+            names=tuple(ph["names"]),
+        ),
         joint=Joint(f(jt["kt"]), f(jt["rt"]), f(jt["kr"]), f(jt["rr"])),
-        drive=Drive(f(dr["kd"]), f(dr["rd"])),
+        drive=Drive(*(f(drive[k]) for k in ("kd", "rd", "kr", "rr"))),
         controller=Controller(f(ct["kp"]), f(ct["rd"]), f(ct["pretension"])),
         mtu=MTU(
             *(f(mu[k]) for k in ("kse", "rde", "pe_a", "pe_b", "rest_length", "free_mass")),
-            insertions=f(mu["insertions"]),
-            origins=f(mu["origins"]),
+            insertions=f(mu["insertions"]).reshape(-1, 3),
+            origins=f(mu["origins"]).reshape(-1, 3),
+            via=f(via),
+            origin_segment=tuple(mu["origin_segment"]),
+            insertion_segment=tuple(mu["insertion_segment"]),
+            via_segment=tuple(map(tuple, mu["via_segment"])),
+            names=tuple(mu["names"]),
         ),
         path=Path(
             kind=path["kind"],
-            **{
-                k: f(path[k])
-                for k in ("amplitude", "t_start", "rise", "dwell", "fall", "radius", "rpm")
-            },
+            **{k: f(path[k]) for k in _PATH_FILLER if k != "kind"},
+            t_start=f(path["t_start"]),
         ),
         gravity=f(sim["gravity"]),
         command=Command(f(cmd["offsets"]).reshape(-1, 3), f(sim["t_end"])),
@@ -450,12 +722,34 @@ def to_dict(config: Config) -> dict[str, dict[str, Any]]:
     for key, spec in SCHEMA["trajectory"].items():
         if spec.kind != "choice" and key != "t_start" and kind in spec.choices:
             traj[key] = py(getattr(p.path, key))
+    ph, mu = p.phalange, p.mtu
+    phalange = {k: py(getattr(ph, k)) for k in ("length", "radius", "mass")}
+    if ph.n > 1 or ph.parent != (-1,):
+        phalange["parent"] = list(ph.parent)
+    if ph.names:
+        phalange["names"] = list(ph.names)
+    if np.any(np.asarray(ph.base) != 0):
+        phalange["base"] = py(ph.base)
+    mtu = {k: py(getattr(mu, k)) for k in SCHEMA["mtu"] if k not in _MTU_STRUCTURE}
+    if any(s != -1 for s in mu.origin_segment):
+        mtu["origin_segment"] = list(mu.origin_segment)
+    if any(s != ph.n - 1 for s in mu.insertion_segment):
+        mtu["insertion_segment"] = list(mu.insertion_segment)
+    if any(mu.via_count):
+        via = np.asarray(mu.via)
+        mtu["via"] = [via[i, :c].tolist() for i, c in enumerate(mu.via_count)]
+        mtu["via_segment"] = [list(v) for v in mu.via_segment]
+    if mu.names:
+        mtu["names"] = list(mu.names)
+    drive = {
+        k: py(getattr(p.drive, k)) for k, spec in SCHEMA["drive"].items() if kind in spec.choices
+    }
     return {
-        "phalange": {k: py(getattr(p.phalange, k)) for k in SCHEMA["phalange"]},
+        "phalange": phalange,
         "joint": {k: py(getattr(p.joint, k)) for k in SCHEMA["joint"]},
-        "drive": {k: py(getattr(p.drive, k)) for k in SCHEMA["drive"]},
+        "drive": drive,
         "controller": {k: py(getattr(p.controller, k)) for k in SCHEMA["controller"]},
-        "mtu": {k: py(getattr(p.mtu, k)) for k in SCHEMA["mtu"]},
+        "mtu": mtu,
         "trajectory": traj,
         "sim": {
             "t_end": o.t_end,
@@ -507,6 +801,9 @@ def dumps(config: Config, header: str = "") -> str:
     return "\n".join(lines).lstrip("\n") + "\n"
 
 
+_MTU_STRUCTURE = ("origin_segment", "insertion_segment", "via", "via_segment", "names")
+
+
 # ------------------------------------------------------------------ parameter paths
 _SECTION_FIELD = {"trajectory": "path"}
 TRACED = tuple(
@@ -514,7 +811,7 @@ TRACED = tuple(
     for s, specs in SCHEMA.items()
     if s not in ("solver",)
     for k, spec in specs.items()
-    if spec.kind in ("float", "vec3", "points")
+    if spec.kind in ("float", "floats", "vec3", "vec3s", "points", "paths")
     and (s, k) not in (("sim", "t_end"), ("sim", "save_dt"))
 )
 

@@ -65,9 +65,32 @@ def _save(fig, path: Path, tight: bool = False) -> None:
 def desired_angle(traj, path: Path, kind: str) -> None:
     """Figs. 6 / 12 / 17: the commanded angle."""
     fig, ax = _figure((6, 3.2), 1, adjust=dict(left=0.11, right=0.97, bottom=0.15, top=0.9))
-    ax.plot(traj.t, np.degrees(traj.desired_angle))
+    if traj.desired_angle.ndim == 1:
+        ax.plot(traj.t, np.degrees(traj.desired_angle))
+    else:  # joint paths: desired (dotted) and real joint angles, per joint and axis
+        want = np.broadcast_to(traj.desired_angle, traj.real_angle.shape)
+        c = 0
+        for k in range(want.shape[1]):
+            for a in range(3):
+                if np.abs(want[:, k, a]).max() > 0:
+                    ax.plot(traj.t, np.degrees(want[:, k, a]), ":", color=f"C{c}")
+                    ax.plot(
+                        traj.t,
+                        np.degrees(traj.real_angle[:, k, a]),
+                        "-",
+                        lw=1,
+                        color=f"C{c}",
+                        label=f"joint {k + 1}, {'xyz'[a]}",
+                    )
+                    c += 1
+        ax.legend(fontsize=7, ncol=2)
     label = {"circumduction": r"$\theta_c$"}.get(kind, r"$\theta_d$")
-    ax.set(xlabel="t [s]", ylabel=f"{label} [deg]", title=f"Desired angle ({kind})")
+    title = (
+        f"Desired angle ({kind})"
+        if traj.desired_angle.ndim == 1
+        else "Joint angles: desired (dotted), real"
+    )
+    ax.set(xlabel="t [s]", ylabel=f"{label} [deg]", title=title)
     ax.grid(alpha=0.3)
     _save(fig, path)
 
@@ -172,6 +195,7 @@ def draw_posture(
     forces=None,
     f_scale=None,
     target=None,
+    paths=None,
     view="oblique",
     alpha=1.0,
     artists=None,
@@ -179,8 +203,10 @@ def draw_posture(
     labels=False,
 ) -> dict:
     """Draw one posture into a 2-D matplotlib Axes, from plain arrays in {0} [m]: the
-    real phalange base -> tip (solid), optionally the virtual one (dashed), the tendons
-    origin H_i -> insertion P_i (MTU i in colour C{i+2}; with `forces` [N] their width
+    real phalange base -> tip (solid; (N, 3) arrays: every segment of a chain),
+    optionally the virtual one (dashed), the tendons origin H_i -> insertion P_i, or
+    through the points of `paths` (n, p, 3) where given (MTU i in colour C{i+2};
+    with `forces` [N] their width
     and opacity grow with forces / f_scale, f_scale defaulting to max(forces)), the
     origins as squares and an optional target point (x). Drawn in mm, projected by
     `view` (a `VIEWS` name or a 2 x 3 matrix); `posture_axes` sets up matching axes.
@@ -190,6 +216,7 @@ def draw_posture(
     `animated=True` the artists are left out of canvas.draw() (for blitting)."""
     m = view_matrix(view)
     origins, insertions = np.asarray(origins, float), np.asarray(insertions, float)
+    paths = np.stack([origins, insertions], axis=1) if paths is None else np.asarray(paths)
     n = len(origins)
     if forces is None:
         shade = np.ones(n)
@@ -197,7 +224,6 @@ def draw_posture(
         f = np.asarray(forces, float)
         scale = float(f_scale) if f_scale else float(np.max(np.abs(f))) or 1.0
         shade = np.clip(f / scale, 0.0, 1.0)
-    seg = lambda p, q: _proj(m, np.stack([p, q]))  # noqa: E731
     if artists is None:
         kw = dict(animated=animated)
         artists = {
@@ -239,40 +265,56 @@ def draw_posture(
             )[0],
         }
     for k, line in enumerate(artists["tendons"]):
-        line.set_data(*seg(origins[k], insertions[k]))
+        line.set_data(*_proj(m, paths[k]))
         line.set_linewidth(0.5 + (1.5 if forces is not None else 0.5) * shade[k])
         line.set_alpha(alpha * (0.45 + 0.55 * shade[k] if forces is not None else 1.0))
     artists["origins"].set_data(*_proj(m, origins))
-    artists["real"].set_data(*seg(base, tip))
+    artists["real"].set_data(*_chain(m, base, tip))
     if virtual_tip is not None:
         vb = base if virtual_base is None else virtual_base
-        artists["virtual"].set_data(*seg(vb, virtual_tip))
+        artists["virtual"].set_data(*_chain(m, vb, virtual_tip))
     artists["target"].set_data(*(_proj(m, target)[:, None] if target is not None else ([], [])))
     return artists
 
 
+def _chain(m, base, tip):
+    """Projected polyline through every segment base -> tip, NaN between segments."""
+    base, tip = np.atleast_2d(base), np.atleast_2d(tip)
+    gap = np.full_like(base, np.nan)
+    return _proj(m, np.stack([base, tip, gap], axis=1).reshape(-1, 3)[:-1])
+
+
 def _pose(traj, i):
     """draw_posture's arrays for save index i of a trajectory."""
-    base = 2 * traj.real_com[i] - traj.real_tip[i]
-    vbase = 2 * traj.virtual_com[i] - traj.virtual_tip[i]
     return dict(
-        base=base,
-        tip=traj.real_tip[i],
-        origins=traj.origins,
+        base=2 * traj.real_com[i] - traj.real_segment_tip[i],
+        tip=traj.real_segment_tip[i],
+        origins=traj.path[i][:, 0],
         insertions=traj.insertion[i],
-        virtual_base=vbase,
-        virtual_tip=traj.virtual_tip[i],
+        paths=traj.path[i],
+        virtual_base=2 * traj.virtual_com[i] - traj.virtual_segment_tip[i],
+        virtual_tip=traj.virtual_segment_tip[i],
     )
 
 
 def _length(traj) -> float:
-    return float(2 * np.linalg.norm(traj.real_tip[0] - traj.real_com[0])) or 0.04
+    """The chain's length at rest [m]."""
+    return (
+        float(2 * np.linalg.norm(traj.real_segment_tip[0] - traj.real_com[0], axis=-1).sum())
+        or 0.04
+    )
+
+
+def _target(traj):
+    """The path the figures show as desired: the desired tip, or (joint paths) the
+    virtual tip."""
+    return traj.virtual_tip if traj.desired_tip is None else traj.desired_tip
 
 
 def _pose_indices(traj, n: int) -> np.ndarray:
     """n save indices spread evenly along the desired tip's path (by arc length), so
     that the poses of a motion that dwells (flexion: rest, hold, rest) do not pile up."""
-    tip = np.asarray(traj.desired_tip)
+    tip = np.asarray(_target(traj))
     s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(tip, axis=0), axis=1))])
     if s[-1] <= 1e-12:
         return np.linspace(0, len(tip) - 1, n).astype(int)
@@ -296,7 +338,11 @@ def postures(traj, path: Path, kind: str, n_poses: int = 7) -> None:
             labels=j == len(idx) - 1,
         )
     ax.plot(
-        *_proj(VIEWS["oblique"], traj.desired_tip), ":", color="k", lw=1, label="desired tip path"
+        *_proj(VIEWS["oblique"], _target(traj)),
+        ":",
+        color="k",
+        lw=1,
+        label="desired tip path" if traj.desired_tip is not None else "virtual tip path",
     )
     x0, x1 = ax.get_xlim()
     ax.set_xlim(x0 - 0.3 * (x1 - x0), x1)  # room for the legend, left of the box
@@ -313,6 +359,8 @@ def postures(traj, path: Path, kind: str, n_poses: int = 7) -> None:
     (i, j), view = _PLANES.get(kind, ((0, 2), "distal"))
     ax2 = fig.add_subplot(grid[1])
     for name, style in (("virtual_tip", "--"), ("real_tip", "-"), ("desired_tip", ":")):
+        if getattr(traj, name) is None:
+            continue
         p = getattr(traj, name) * MM
         ax2.plot(p[:, i], p[:, j], style, label=name.replace("_", " "))
     ax2.set(
@@ -327,16 +375,24 @@ def postures(traj, path: Path, kind: str, n_poses: int = 7) -> None:
 
 
 def com(traj, path: Path) -> None:
-    """Figs. 8 / 14 / 19: COM of the virtual and the real phalange."""
+    """Figs. 8 / 14 / 19: COM of the virtual and the real phalange (of a chain: every
+    segment's, in turn)."""
     fig, axes = _figure(
         (7, 6),
         3,
         sharex=True,
         adjust=dict(left=0.12, right=0.97, bottom=0.09, top=0.94, hspace=0.22),
     )
+    n_seg = traj.real_com.shape[1]
     for k, ax in enumerate(axes):
-        ax.plot(traj.t, traj.virtual_com[:, k] * MM, "--", label="virtual")
-        ax.plot(traj.t, traj.real_com[:, k] * MM, "-", lw=1, label="real")
+        for s in range(n_seg):
+            tag = "" if n_seg == 1 else f", segment {s + 1}"
+            ax.plot(
+                traj.t, traj.virtual_com[:, s, k] * MM, "--", color=f"C{s}", label=f"virtual{tag}"
+            )
+            ax.plot(
+                traj.t, traj.real_com[:, s, k] * MM, "-", lw=1, color=f"C{s}", label=f"real{tag}"
+            )
         ax.set_ylabel(f"{_AXES[k]}_C [mm]")
         ax.grid(alpha=0.3)
     axes[0].legend()
@@ -442,7 +498,7 @@ def animation_frames(
     for col, view in enumerate(("oblique", plane)):
         ax = fig.add_subplot(1, 2, col + 1)
         posture_axes(ax, view, length, fontsize=6)
-        ax.plot(*_proj(view_matrix(view), traj.desired_tip), ":", color="0.5", lw=0.8)
+        ax.plot(*_proj(view_matrix(view), _target(traj)), ":", color="0.5", lw=0.8)
         panels.append((ax, view))
     panels[1][0].set_title(f"{plane} view", fontsize=8)
     fig.suptitle(
@@ -481,7 +537,7 @@ def animation_frames(
                 **_pose(traj, i),
                 forces=traj.f_se[i],
                 f_scale=f_scale,
-                target=traj.desired_tip[i],
+                target=_target(traj)[i],
                 view=view,
                 artists=a,
             )

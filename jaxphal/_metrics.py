@@ -13,7 +13,7 @@ MM = 1e3  # m -> mm
 
 
 def tracking_mse_mm2(traj: Trajectory):
-    """mean_t |r_C,real - r_C,virtual|^2 [mm^2]."""
+    """mean over t and segments of |r_C,real - r_C,virtual|^2 [mm^2]."""
     d = (traj.real_com - traj.virtual_com) * MM
     return jnp.mean(jnp.sum(d**2, axis=-1))
 
@@ -21,6 +21,26 @@ def tracking_mse_mm2(traj: Trajectory):
 def tracking_rms_mm(traj: Trajectory):
     """Root of `tracking_mse_mm2` [mm]."""
     return jnp.sqrt(tracking_mse_mm2(traj))
+
+
+def tracking_max_mm(traj: Trajectory):
+    """max over t and segments of |r_C,real - r_C,virtual| [mm]."""
+    return jnp.max(jnp.linalg.norm(traj.real_com - traj.virtual_com, axis=-1)) * MM
+
+
+def _angle_error_deg(traj: Trajectory):
+    """Real joint displacements theta_k against the joint paths theta_d,k [deg]."""
+    return jnp.degrees(traj.real_angle - traj.desired_angle)
+
+
+def angle_rms_deg(traj: Trajectory):
+    """RMS over t, joints and axes of theta_k,real - theta_d,k [deg] (joint paths)."""
+    return jnp.sqrt(jnp.mean(_angle_error_deg(traj) ** 2))
+
+
+def angle_max_deg(traj: Trajectory):
+    """max over t, joints and axes of |theta_k,real - theta_d,k| [deg] (joint paths)."""
+    return jnp.max(jnp.abs(_angle_error_deg(traj)))
 
 
 def tip_mse_mm2(traj: Trajectory):

@@ -19,44 +19,90 @@ Vec3 = Float[Array, "3"]
 
 
 class Phalange(eqx.Module):
-    """Uniform cylinder, body frame at the base centre O11, long axis = body y (Table 1)."""
+    """The segments of the chain (docs/model.md Secs. 1, 11): uniform cylinders, each
+    with its body frame at its base centre O11 and its long axis = body y (Table 1).
 
-    length: Scalar  # l [m]
-    radius: Scalar  # r [m]
-    mass: Scalar  # m [kg]
+    One segment (the paper's phalange) holds scalars; a chain of N holds (N,) arrays.
+    `parent[k]` is -1 (the ground) or an earlier segment; the joint at segment k's base
+    attaches it to its parent's tip O12, or to the ground point `base`.
+    """
+
+    length: Float[Array, "*n"]  # l [m]
+    radius: Float[Array, "*n"]  # r [m]
+    mass: Float[Array, "*n"]  # m [kg]
+    base: Vec3 | float = 0.0  # ground anchor of ground-parented segments [m], {0}
+    parent: tuple[int, ...] = eqx.field(static=True, default=(-1,))
+    names: tuple[str, ...] = eqx.field(static=True, default=())
 
     @property
-    def com(self) -> Vec3:
-        """Centre of mass C in body coordinates [m]."""
-        return jnp.stack([0.0 * self.length, self.length / 2, 0.0 * self.length])
+    def n(self) -> int:
+        """Number of segments N."""
+        return len(self.parent)
+
+    def _per_segment(self, x):
+        return jnp.broadcast_to(x, (self.n,))
 
     @property
-    def tip(self) -> Vec3:
-        """Tip O12 in body coordinates [m]."""
-        return jnp.stack([0.0 * self.length, self.length, 0.0 * self.length])
+    def com(self) -> Float[Array, "n 3"]:
+        """Centre of mass C of each segment in its body coordinates [m]."""
+        l = self._per_segment(self.length)
+        return jnp.stack([0.0 * l, l / 2, 0.0 * l], axis=-1)
 
     @property
-    def inertia(self) -> Vec3:
+    def tip(self) -> Float[Array, "n 3"]:
+        """Tip O12 of each segment in its body coordinates [m]."""
+        l = self._per_segment(self.length)
+        return jnp.stack([0.0 * l, l, 0.0 * l], axis=-1)
+
+    @property
+    def inertia(self) -> Float[Array, "n 3"]:
         """Principal inertia about C in body axes [kg m^2]: m(3r^2+l^2)/12, m r^2/2."""
-        m, r, l = self.mass, self.radius, self.length
+        m, r, l = (self._per_segment(x) for x in (self.mass, self.radius, self.length))
         ixx = m * (3 * r**2 + l**2) / 12
-        return jnp.stack([ixx, m * r**2 / 2, ixx])
+        return jnp.stack([ixx, m * r**2 / 2, ixx], axis=-1)
+
+    @property
+    def masses(self) -> Float[Array, " n"]:
+        return self._per_segment(self.mass)
+
+    def rest_bases(self) -> Float[Array, "n 3"]:
+        """Base points O11 in {0} [m] in the rest posture: the chain straight along +Y0,
+        every body frame aligned with {0}."""
+        l = self._per_segment(self.length)
+        bases = []
+        for k, p in enumerate(self.parent):
+            up = jnp.stack([0.0 * l[k], l[p], 0.0 * l[k]]) if p >= 0 else None
+            bases.append(self.base if p < 0 else bases[p] + up)
+        return jnp.stack(bases)
+
+    @property
+    def reach(self) -> Scalar:
+        """Distance from `base` to the last segment's tip at rest [m] (the tip drive's
+        arm: l for one segment)."""
+        if self.n == 1:
+            return jnp.reshape(self.length, ())
+        tip = self.rest_bases()[-1] + self.tip[-1]
+        return jnp.linalg.norm(tip - self.base)
 
 
 class Joint(eqx.Module):
-    """Compliant joint couplings at O11 (eqs. 10-15, Table 2), per axis (x, y, z)."""
+    """Compliant joint couplings at each segment's base O11 (eqs. 10-15, Table 2;
+    docs/model.md Sec. 11), per axis (x, y, z): (3,) for one segment, (N, 3) for a chain."""
 
-    kt: Vec3  # translational stiffness [N/m], inertial axes
-    rt: Vec3  # translational damping [N s/m], inertial axes
-    kr: Vec3  # rotational stiffness [N m/rad], body axes
-    rr: Vec3  # rotational damping [N m s/rad], body axes
+    kt: Float[Array, "*n 3"]  # translational stiffness [N/m], inertial axes
+    rt: Float[Array, "*n 3"]  # translational damping [N s/m], inertial axes
+    kr: Float[Array, "*n 3"]  # rotational stiffness [N m/rad], child body axes
+    rr: Float[Array, "*n 3"]  # rotational damping [N m s/rad], child body axes
 
 
 class Drive(eqx.Module):
-    """Tip spring-damper through which the flow source drives the virtual phalange."""
+    """Spring-dampers through which flow sources drive the virtual chain: at the last
+    segment's tip (tip paths, eqs. 24-28) or at every joint (joint paths, Sec. 11)."""
 
-    kd: Scalar  # K_d [N/m]
-    rd: Scalar  # R_d [N s/m]
+    kd: Scalar  # tip K_d [N/m]
+    rd: Scalar  # tip R_d [N s/m]
+    kr: Float[Array, "*n 3"]  # joint drive K_dr [N m/rad], child body axes
+    rr: Float[Array, "*n 3"]  # joint drive R_dr [N m s/rad], child body axes
 
 
 class Controller(eqx.Module):
@@ -76,8 +122,18 @@ class MTU(eqx.Module):
     pe_b: Scalar  # PE exponent b [-]
     rest_length: Scalar  # L0 [m], turns q_PE into strain
     free_mass: Scalar  # point mass at the free end, delta m [kg]
-    insertions: Float[Array, "n_mtu 3"]  # P_i on the phalange, body coordinates [m]
-    origins: Float[Array, "n_mtu 3"]  # H_i, fixed in {0} [m]
+    insertions: Float[Array, "n_mtu 3"]  # P_i, body coordinates of its segment [m]
+    origins: Float[Array, "n_mtu 3"]  # H_i, body coordinates of its segment ({0}: ground) [m]
+    via: Float[Array, "n_mtu v 3"]  # via points, body coordinates [m]; rows past
+    # `via_count[i]` are unused
+    origin_segment: tuple[int, ...] = eqx.field(static=True, default=())  # -1: ground
+    insertion_segment: tuple[int, ...] = eqx.field(static=True, default=())
+    via_segment: tuple[tuple[int, ...], ...] = eqx.field(static=True, default=())
+    names: tuple[str, ...] = eqx.field(static=True, default=())
+
+    @property
+    def via_count(self) -> tuple[int, ...]:
+        return tuple(len(s) for s in self.via_segment)
 
 
 class Path(eqx.Module):
@@ -86,10 +142,12 @@ class Path(eqx.Module):
     `kind` picks the motion; the fields a kind does not use are ignored.
     Rest-to-rest (flexion, adduction): 0 until `t_start`, rise to `amplitude` over
     `rise`, hold for `dwell`, return to 0 over `fall`. Circumduction: a circle of
-    `radius` at `rpm` revolutions per minute from `t_start`.
+    `radius` at `rpm` revolutions per minute from `t_start`. Joint paths (docs/model.md
+    Sec. 11): "joints", the rest-to-rest profile to `angles` per joint; "periodic",
+    A (sin(2 pi f tau + phase) - sin(phase)) for tau = t - t_start > 0.
     """
 
-    kind: str = eqx.field(static=True)  # "flexion" | "adduction" | "circumduction"
+    kind: str = eqx.field(static=True)  # see `jaxphal._paths.KINDS`
     amplitude: Scalar  # theta_f [rad]
     t_start: Scalar  # [s]
     rise: Scalar  # [s]
@@ -97,6 +155,10 @@ class Path(eqx.Module):
     fall: Scalar  # [s]
     radius: Scalar  # r_c [m]
     rpm: Scalar  # N [rev/min]
+    angles: Float[Array, "*n 3"] | float = 0.0  # joint paths: amplitudes A_k [rad],
+    # child body axes
+    phase: Float[Array, "*n 3"] | float = 0.0  # periodic joint paths: phases [rad]
+    frequency: Scalar | float = 1.0  # periodic joint paths [Hz]
 
 
 class Command(eqx.Module):
@@ -125,6 +187,10 @@ class Params(eqx.Module):
     @property
     def n_mtu(self) -> int:
         return self.mtu.insertions.shape[0]
+
+    @property
+    def n_segment(self) -> int:
+        return self.phalange.n
 
 
 @dataclasses.dataclass(frozen=True)

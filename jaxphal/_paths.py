@@ -1,13 +1,17 @@
-"""Desired tip motion of the virtual phalange (paper Sec. 3, eqs. 24-28; docs/model.md Sec. 4)."""
+"""Desired motions of the virtual chain: tip paths (paper Sec. 3, eqs. 24-28;
+docs/model.md Sec. 4) and joint-angle paths (docs/model.md Sec. 11)."""
 
 from __future__ import annotations
 
+import equinox as eqx
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
 from ._params import Command, Path, Phalange
 
-KINDS = ("flexion", "adduction", "circumduction")
+TIP_KINDS = ("flexion", "adduction", "circumduction")  # the tip drive follows a tip path
+JOINT_KINDS = ("joints", "periodic")  # joint drives follow per-joint angle paths
+KINDS = TIP_KINDS + JOINT_KINDS
 
 
 def _smoothstep7(tau):
@@ -20,7 +24,17 @@ def _smoothstep7(tau):
 
 
 def desired_angle(t, path: Path):
-    """Desired angle [rad] and its rate [rad/s]: theta_d (eqs. 24-26) or theta_c (eq. 28)."""
+    """Desired angle [rad] and its rate [rad/s]: theta_d (eqs. 24-26) or theta_c (eq. 28);
+    for joint paths, theta_d,k per joint and body axis (`path.angles`' shape)."""
+    if path.kind == "periodic":
+        w = 2 * jnp.pi * path.frequency
+        tau = jnp.maximum(t - path.t_start, 0.0)
+        on = t > path.t_start
+        angle = path.angles * (jnp.sin(w * tau + path.phase) - jnp.sin(path.phase))
+        rate = jnp.where(on, path.angles * w * jnp.cos(w * tau + path.phase), 0.0)
+        return angle, rate
+    if path.kind == "joints":
+        path = eqx.tree_at(lambda p: p.amplitude, path, path.angles)
     if path.kind == "circumduction":
         rate = 2 * jnp.pi * path.rpm / 60
         on = t > path.t_start
@@ -37,20 +51,22 @@ def desired_tip(t, path: Path, phalange: Phalange) -> tuple[Float[Array, 3], Flo
 
     Flexion: counter-clockwise about Z0 (tip toward -X0); adduction: clockwise about X0
     (tip toward -Z0); circumduction: eq. 27, a circle of radius r_c in the plane y = l
-    starting at the upright tip and moving toward -Z0.
+    starting at the upright tip and moving toward -Z0. For a chain, l is the rest
+    distance from the ground anchor to the last segment's tip, and the paths are taken
+    about the anchor.
     """
-    l = phalange.length
+    l, base = phalange.reach, phalange.base
     theta, rate = desired_angle(t, path)
     c, s, zero = jnp.cos(theta), jnp.sin(theta), jnp.zeros_like(theta)
     if path.kind == "flexion":
-        pos = l * jnp.stack([-s, c, zero])
+        pos = base + l * jnp.stack([-s, c, zero])
         vel = l * rate * jnp.stack([-c, -s, zero])
     elif path.kind == "adduction":
-        pos = l * jnp.stack([zero, c, -s])
+        pos = base + l * jnp.stack([zero, c, -s])
         vel = l * rate * jnp.stack([zero, -s, -c])
     elif path.kind == "circumduction":
         rc = path.radius
-        pos = jnp.stack([rc * (c - 1), l + zero, -rc * s])
+        pos = base + jnp.stack([rc * (c - 1), l + zero, -rc * s])
         vel = rc * rate * jnp.stack([-s, zero, -c])
     else:
         raise ValueError(f"trajectory.kind: unknown kind {path.kind!r}; expected one of {KINDS}")

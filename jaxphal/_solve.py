@@ -21,7 +21,6 @@ from jaxtyping import Array, Float, Int
 from ._dynamics import State, initial_state, observe, vector_field
 from ._linalg import LU
 from ._params import Config, Options, Params
-from ._paths import desired_angle
 from ._rosenbrock import Rodas4
 
 RESULTS = dfx.RESULTS
@@ -61,19 +60,23 @@ class Trajectory(eqx.Module):
     """A simulated run on the save grid; positions in {0} [m], forces [N], n = n_mtu."""
 
     t: Float[Array, " t"]  # [s]
-    desired_angle: Float[Array, " t"]  # theta_d or theta_c [rad]
-    desired_tip: Float[Array, "t 3"]  # the task's tip path
-    command_tip: Float[Array, "t 3"]  # the path the virtual tip is driven along
-    real_com: Float[Array, "t 3"]
-    virtual_com: Float[Array, "t 3"]
-    real_tip: Float[Array, "t 3"]
+    # theta_d or theta_c [rad]; joint paths: theta_d,k per joint and body axis (t, N, 3)
+    desired_angle: Float[Array, "t ..."]
+    desired_tip: Float[Array, "t 3"] | None  # the task's tip path (tip paths only)
+    command_tip: Float[Array, "t 3"] | None  # the path the virtual tip is driven along
+    real_com: Float[Array, "t N 3"]  # per segment
+    virtual_com: Float[Array, "t N 3"]
+    real_tip: Float[Array, "t 3"]  # the last segment's tip
     virtual_tip: Float[Array, "t 3"]
-    real_rot: Float[Array, "t 3 3"]  # R, body to {0}
-    virtual_rot: Float[Array, "t 3 3"]
-    real_angle: Float[Array, "t 3"]  # joint angles theta_b (body axes) [rad]
-    virtual_angle: Float[Array, "t 3"]
+    real_segment_tip: Float[Array, "t N 3"]  # every segment's tip O12
+    virtual_segment_tip: Float[Array, "t N 3"]
+    real_rot: Float[Array, "t N 3 3"]  # R, body to {0}
+    virtual_rot: Float[Array, "t N 3 3"]
+    real_angle: Float[Array, "t N 3"]  # joint displacements theta_k (body axes) [rad]
+    virtual_angle: Float[Array, "t N 3"]
     insertion: Float[Array, "t n 3"]  # real insertion points P_i
-    origins: Float[Array, "n 3"]  # H_i
+    path: Float[Array, "t n p 3"]  # real tendon path points (origin, via..., insertion)
+    origins: Float[Array, "n 3"]  # H_i (body coordinates of their segment)
     q_se: Float[Array, "t n"]  # [m]
     q_pe: Float[Array, "t n"]  # [m]
     f_se: Float[Array, "t n"]
@@ -255,13 +258,18 @@ def causal_blocks(state0: State):
     n_phys) (the CNS evolves on its own, the plant follows it, the energy ledger after
     them feeds nothing back) and the vector field as a function of the blocks,
     `block_field(t, (cns, plant, ledger), params)`, equal to the flat one."""
-    parts = ((state0.virtual, state0.q_d), (state0.real, state0.mtu), state0.ledger)
+    parts = (
+        (state0.virtual, state0.q_d, state0.q_r),
+        (state0.real, state0.mtu),
+        state0.ledger,
+    )
     flat_parts, unravel_parts = zip(*(ravel_pytree(part) for part in parts))
 
     @jax.jit
     def block_field(t, ys, args):
-        (virtual, q_d), (real, mtu), ledger = (u(y) for u, y in zip(unravel_parts, ys))
-        return ravel_pytree(vector_field(t, State(virtual, q_d, real, mtu, ledger), args))[0]
+        (virtual, q_d, q_r), (real, mtu), ledger = (u(y) for u, y in zip(unravel_parts, ys))
+        y = State(virtual, q_d, q_r, real, mtu, ledger)
+        return ravel_pytree(vector_field(t, y, args))[0]
 
     n_cns = flat_parts[0].size
     return (n_cns, n_cns + flat_parts[1].size), block_field
@@ -360,18 +368,21 @@ def _package(ts, ys: State, params: Params, stats, result) -> Trajectory:
     aux = observe(ts, ys, params)
     return Trajectory(
         t=ts,
-        desired_angle=jax.vmap(lambda t: desired_angle(t, params.path)[0])(ts),
+        desired_angle=aux.desired_angle,
         desired_tip=aux.desired_tip,
         command_tip=aux.command_tip,
         real_com=ys.real.r_c,
         virtual_com=ys.virtual.r_c,
         real_tip=aux.real_tip,
         virtual_tip=aux.virtual_tip,
+        real_segment_tip=aux.real_segment_tip,
+        virtual_segment_tip=aux.virtual_segment_tip,
         real_rot=ys.real.rot,
         virtual_rot=ys.virtual.rot,
         real_angle=ys.real.theta,
         virtual_angle=ys.virtual.theta,
         insertion=aux.insertion,
+        path=aux.path,
         origins=params.mtu.origins,
         q_se=ys.mtu.q_se,
         q_pe=ys.mtu.q_pe,
@@ -419,7 +430,7 @@ def check(traj: Trajectory) -> Trajectory:
     if isinstance(result._value, jax.core.Tracer):
         return result.error_if(traj, result != RESULTS.successful)
     if result != RESULTS.successful:
-        finite = np.isfinite(np.asarray(traj.real_com)).all(axis=1)
+        finite = np.isfinite(np.asarray(traj.real_tip)).all(axis=1)
         t_ok = float(np.asarray(traj.t)[finite][-1]) if finite.any() else 0.0
         why = "its wall-clock budget ran out" if status(result) == "budget" else RESULTS[result]
         raise SimulationError(

@@ -26,8 +26,8 @@ from jaxtyping import Array, Float
 from ._dynamics import (
     Body,
     Muscles,
+    _at,
     _kinematics,
-    _point,
     actuated_real,
     driven_virtual,
     initial_state,
@@ -89,15 +89,15 @@ def advance(y: Plant, f_cf, params: Params, dt, n_sub: int) -> Plant:
 
 
 class Readout(eqx.Module):
-    """What sensors see of the plant (SI units, {0} frame)."""
+    """What sensors see of the plant (SI units, {0} frame); N segments, n MTUs."""
 
-    rot: Float[Array, "3 3"]  # R, body to {0}
-    omega: Float[Array, 3]  # angular velocity [rad/s]
-    tip: Float[Array, 3]  # tip position O12 [m]
+    rot: Float[Array, "N 3 3"]  # R of each segment, body to {0}
+    omega: Float[Array, "N 3"]  # angular velocities [rad/s]
+    tip: Float[Array, 3]  # the last segment's tip O12 [m]
     tip_vel: Float[Array, 3]  # [m/s]
-    base: Float[Array, 3]  # base point O11 [m]
+    base: Float[Array, "N 3"]  # base points O11 [m]
     insertion: Float[Array, "n 3"]  # P_i [m]
-    length: Float[Array, " n"]  # tendon lengths |H_i - P_i| [m]
+    length: Float[Array, " n"]  # tendon path lengths [m]
     length_rate: Float[Array, " n"]  # d length / dt [m/s]
     f_se: Float[Array, " n"]  # MTU force on the phalange [N]
 
@@ -105,15 +105,17 @@ class Readout(eqx.Module):
 def readout(y: Plant, params: Params) -> Readout:
     body = y.real
     k = _kinematics(body, params)
-    tip, tip_vel, _ = _point(body, k, params, params.phalange.tip)
-    base = _point(body, k, params, jnp.zeros(3))[0]
+    tip, tip_vel = _at(body, k, k.arm_tip)
+    base = _at(body, k, k.arm_base)[0]
     t = tendons(body, k, params)
     f_se = params.mtu.kse * jnp.maximum(y.mtu.q_se, 0.0)
-    return Readout(body.rot, k.omega, tip, tip_vel, base, t.insertion, t.length, -t.speed, f_se)
+    return Readout(
+        body.rot, k.omega, tip[-1], tip_vel[-1], base, t.insertion, t.length, -t.speed, f_se
+    )
 
 
 class VirtualPhalange(eqx.Module):
-    """The emulated CNS's virtual phalange and its drive spring (docs/model.md Sec. 4)."""
+    """The emulated CNS's virtual phalange and its tip drive spring (docs/model.md Sec. 4)."""
 
     virtual: Body
     q_d: Float[Array, 3]  # drive spring displacement [m]
@@ -158,7 +160,8 @@ def _advance(y, field, t0, dt, n_sub, body, kinked=None):
         ros2(lambda t, z: ravel_pytree(field(t, unravel(z)))[0], t0, flat, dt, n_sub, kinks)
     )
     rot = body(y).rot
-    return eqx.tree_at(lambda x: body(x).rot, y, 0.5 * rot @ (3.0 * jnp.eye(3) - rot.T @ rot))
+    fixed = 0.5 * rot @ (3.0 * jnp.eye(3) - jnp.swapaxes(rot, -1, -2) @ rot)
+    return eqx.tree_at(lambda x: body(x).rot, y, fixed)
 
 
 def _indices(y, where) -> np.ndarray:

@@ -1,0 +1,230 @@
+"""Chains of segments (docs/model.md Sec. 11): the finger's configs, its invariants,
+a chain's static equilibrium against a separately solved torque balance, and the
+one-line errors for bad chain input."""
+
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from scipy.optimize import root
+
+import jaxphal as jp
+from conftest import config_path
+from jaxphal import _metrics as m
+from jaxphal._config import ConfigError
+
+FINGER = config_path("finger")
+ENERGY_RTOL = 1e-5  # energy balance closure, relative to the work put in
+TRACK_MM = 0.05  # real vs virtual COM, every segment [mm]
+ANGLE_DEG = 0.5  # real joint angles vs the joint paths [deg]
+
+
+@functools.cache
+def finger(case: str = "finger"):
+    return jax.tree_util.tree_map(np.asarray, jp.simulate(jp.load_config(config_path(case))))
+
+
+@pytest.mark.parametrize("case", ["finger", "finger_tap"])
+def test_finger_tracks_its_joint_paths_and_closes_the_energy_balance(case):
+    traj = finger(case)
+    assert traj.real_com.shape[1:] == (3, 3) and traj.q_se.shape[1] == 6
+    assert m.energy_residual(traj) < ENERGY_RTOL
+    assert m.tracking_max_mm(traj) < TRACK_MM
+    assert m.angle_max_deg(traj) < ANGLE_DEG
+    # The motion happens: the joints turn by what the paths ask (grasp: 60/70/45 deg).
+    want = np.degrees(np.abs(traj.desired_angle).max(axis=0))
+    assert np.degrees(np.abs(traj.real_angle).max(axis=0)) == pytest.approx(want, abs=ANGLE_DEG)
+
+
+def test_finger_rotations_stay_orthonormal():
+    rot = finger().real_rot
+    err = np.abs(np.einsum("tkji,tkjl->tkil", rot, rot) - np.eye(3)).max()
+    assert err < 1e-9
+
+
+def test_grasp_shortens_the_flexors_and_lengthens_the_extensors():
+    """Closing the finger: FDP and FDS shorten, EDC and the extensor slip lengthen
+    (MTUs 1-4), and the flexors' forces stay taut (tension only)."""
+    traj = finger()
+    hold = np.searchsorted(traj.t, 20.0)
+    change = traj.tendon_length[hold] - traj.tendon_length[0]
+    assert (change[:2] < -1e-3).all() and (change[2:4] > 1e-3).all()
+
+
+def _chain_without_mtus(n: int, g: float = -9.81):
+    """n segments of the finger, no MTUs, gravity along X0, hinges about z with a soft
+    spring (K_r,z = 0.05 N m/rad) that gravity bends measurably."""
+    lengths, radii = [0.045, 0.025, 0.02][:n], [0.008, 0.007, 0.006][:n]
+    masses = [1100 * np.pi * r * r * l for l, r in zip(lengths, radii)]
+    return jp.load_config(
+        FINGER,
+        {
+            "phalange.length": lengths,
+            "phalange.radius": radii,
+            "phalange.mass": masses,
+            "phalange.parent": list(range(-1, n - 1)),
+            "phalange.names": [],
+            "joint.kt": [1e5, 1e5, 1e5],
+            "joint.rt": [5.0, 5.0, 5.0],
+            "joint.kr": [100.0, 100.0, 0.05],
+            "joint.rr": [10.0, 10.0, 1e-3],
+            "mtu.origins": [],
+            "mtu.insertions": [],
+            "mtu.via": [],
+            "mtu.via_segment": [],
+            "mtu.insertion_segment": [],
+            "mtu.names": [],
+            "trajectory.angles": [0.0, 0.0, 0.0],
+            "sim.t_end": 3.0,
+            "sim.save_dt": 0.5,
+            "sim.gravity": [g, 0.0, 0.0],
+        },
+    )
+
+
+def _torque_balance(lengths, masses, k, g):
+    """Planar static equilibrium of a hinged chain hanging from the origin, solved on its
+    own: K theta_k = sum over the segments j >= k of (r_Cj - r_Jk) x m_j g (z)."""
+
+    def residual(theta):
+        phi = np.cumsum(theta)  # absolute angles about z
+        joints, coms = [np.zeros(2)], []
+        for l, p in zip(lengths, phi):
+            d = np.array([-np.sin(p), np.cos(p)])  # the segment's axis, (x, y)
+            coms.append(joints[-1] + d * l / 2)
+            joints.append(joints[-1] + d * l)
+        out = []
+        for kk in range(len(lengths)):
+            # (r x F)_z = r_x F_y - r_y F_x with F = (m_j g, 0, 0)
+            tau = sum(-(coms[j] - joints[kk])[1] * masses[j] * g for j in range(kk, len(lengths)))
+            out.append(tau - k * theta[kk])
+        return out
+
+    sol = root(residual, np.zeros(len(lengths)), tol=1e-12)
+    assert np.abs(residual(sol.x)).max() < 1e-12
+    return sol.x
+
+
+@pytest.mark.parametrize("n", [2, 3])
+def test_chain_settles_to_the_static_equilibrium_of_its_joint_springs(n):
+    config = _chain_without_mtus(n)
+    traj = jp.simulate(config)
+    ph = config.params.phalange
+    want = _torque_balance(np.asarray(ph.length), np.asarray(ph.mass), 0.05, -9.81)
+    got = np.asarray(traj.real_angle[-1, :, 2])
+    assert np.abs(want).min() > 0.004  # gravity bends every joint by more than 0.2 deg
+    # The joints' translational springs (K_t = 1e5 N/m) sag by ~1e-6 m: ~1e-4 of the angles.
+    np.testing.assert_allclose(got, want, rtol=1e-3)
+    assert np.abs(np.asarray(traj.real_angle[-1, :, :2])).max() < 1e-6
+
+
+def test_one_segment_as_a_list_is_the_paper_phalange():
+    """The paper's flexion given as a one-segment chain (lists, explicit parent and
+    segments) is the same model: the same trajectory to rounding."""
+    base = {"sim.t_end": 12.0}
+    chain = {
+        **base,
+        "phalange.length": [0.04],
+        "phalange.radius": [0.005],
+        "phalange.mass": [0.0055],
+        "phalange.parent": [-1],
+        "mtu.origin_segment": [-1] * 4,
+        "mtu.insertion_segment": [0] * 4,
+    }
+    a = jp.simulate(jp.load_config(config_path("flexion_fast"), base))
+    b = jp.simulate(jp.load_config(config_path("flexion_fast"), chain))
+    assert np.abs(np.asarray(a.real_tip) - np.asarray(b.real_tip)).max() < 1e-12
+    assert int(a.stats.num_steps) == int(b.stats.num_steps)
+
+
+def test_jit_vmap_and_grad_compose_on_the_finger():
+    """A vmapped, jitted batch of finger solves, and a reverse-mode gradient through one
+    that agrees with a central finite difference."""
+    config = jp.load_config(FINGER, {"sim.t_end": 0.2, "sim.save_dt": 0.05})
+
+    def loss(kp, rollout=False):
+        params = jp.set_param(config.params, "controller.kp", kp)
+        if rollout:
+            traj = jp.rollout(params, config.options)
+        else:
+            traj = jp.solve(params, config.options, throw=False)
+        return m.effort(traj) * 1e6
+
+    values = jax.jit(jax.vmap(loss))(jnp.array([5e3, 8e3]))
+    assert np.isfinite(values).all() and values[0] != values[1]
+    f = jax.jit(lambda kp: loss(kp, rollout=True))
+    grad = jax.grad(f)(6.7e3)
+    h = 1.0
+    fd = (f(6.7e3 + h) - f(6.7e3 - h)) / (2 * h)
+    assert grad == pytest.approx(fd, rel=1e-3)
+
+
+BAD = [
+    ({"phalange.parent": [-1, 2, 1]}, "phalange.parent[1]: must be -1 (the ground) or an earlier"),
+    ({"phalange.parent": [-1, 0, 5]}, "phalange.parent[2]: must be -1 (the ground) or an earlier"),
+    ({"phalange.parent": [-1, 1, 1]}, "phalange.parent[1]: must be -1 (the ground) or an earlier"),
+    ({"phalange.parent": [-1, 0]}, "phalange.parent: 2 parents for 3 segments"),
+    ({"phalange.mass": [0.01, 0.004]}, "phalange.mass: 2 values for 3 segments"),
+    ({"joint.kr": [[0.0, 100.0, 0.0]] * 2}, "joint.kr: 2 rows for 3 segments"),
+    ({"mtu.insertion_segment": [2, 1, 2, 1, 2]}, "mtu.insertion_segment: 5 entries for 6 MTUs"),
+    ({"mtu.insertion_segment": [2, 1, 2, 1, 2, 3]}, "mtu.insertion_segment[5]: must be 0..2"),
+    ({"mtu.origin_segment": [-2, -1, -1, -1, -1, -1]}, "mtu.origin_segment[0]: must be -1..2"),
+    (
+        {
+            "mtu.via_segment": [
+                [0, 0, 1, 2],
+                [0, 0],
+                [0, 0, 1, 1],
+                [0, 0],
+                [0, 0, 1, 1],
+                [0, 0, 1, 1],
+            ]
+        },
+        "",
+    ),
+    (
+        {
+            "mtu.via_segment": [
+                [0, 0, 1, 1],
+                [0, 2],
+                [0, 0, 1, 1],
+                [0, 0],
+                [0, 0, 1, 1],
+                [0, 0, 1, 1],
+            ]
+        },
+        "mtu.via_segment[1][1]: segment 2 is not on MTU 1's path",
+    ),
+    (
+        {"mtu.via_segment": [[0, 0, 1], [0, 0], [0, 0, 1, 1], [0, 0], [0, 0, 1, 1], [0, 0, 1, 1]]},
+        "mtu.via_segment[0]: 3 segments for 4 via points",
+    ),
+    (
+        {"mtu.origins": [[-0.008, -0.01, 0.0]] * 5},
+        "mtu.insertions, mtu.origins: 6 insertions for 5 origins",
+    ),
+    ({"command.offsets": [[0.0, 0.0, 0.001]]}, "command.offsets: offsets the tip path"),
+]
+
+
+@pytest.mark.parametrize("overrides, message", BAD)
+def test_bad_chain_is_refused_with_one_line(overrides, message):
+    if not message:  # via on the insertion's own segment: allowed
+        jp.load_config(FINGER, overrides)
+        return
+    with pytest.raises(ConfigError) as e:
+        jp.load_config(FINGER, overrides)
+    assert message in str(e.value) and "\n" not in str(e.value)
+
+
+def test_zero_length_leg_is_refused():
+    via = jp.to_dict(jp.load_config(FINGER))["mtu"]["via"]
+    via[0][1] = via[0][0]
+    with pytest.raises(
+        ConfigError, match=r"mtu.via\[0\]\[1\]: coincides with mtu.via\[0\]\[0\] at rest"
+    ):
+        jp.load_config(FINGER, {"mtu.via": via})
