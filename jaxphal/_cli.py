@@ -182,6 +182,8 @@ def summary(traj, config, timings: dict) -> dict:
         "tracking_max_mm",
         "tip_rms_mm",
         "tip_max_mm",
+        "angle_rms_deg",
+        "angle_max_deg",
         "f_se_peak_n",
         "f_se_min_n",
         "f_cf_peak_n",
@@ -189,7 +191,7 @@ def summary(traj, config, timings: dict) -> dict:
         "slack_mtus",
         "effort_n2",
     ]
-    return {k: out[k] for k in order + [k for k in out if k not in order]}
+    return {k: out[k] for k in order + [k for k in out if k not in order] if k in out}
 
 
 def _say(args, text: str) -> None:

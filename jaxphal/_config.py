@@ -351,6 +351,8 @@ def validate(raw: Mapping[str, Any]) -> dict[str, dict[str, Any]]:
     kind = (
         raw.get("trajectory", {}).get("kind") if isinstance(raw.get("trajectory"), dict) else None
     )
+    if kind is not None:  # first: which keys are used depends on it
+        _value("trajectory.kind", kind, SCHEMA["trajectory"]["kind"])
     out: dict[str, dict[str, Any]] = {}
     for section, specs in SCHEMA.items():
         given = raw.get(section, {})

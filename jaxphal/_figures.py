@@ -18,7 +18,12 @@ DPI = 110
 _AXES = "xyz"
 # The plane of each motion: radial view (flexion, Fig. 5), volar view (adduction,
 # Fig. 11); otherwise the distal view (circumduction, Fig. 18).
-_PLANES = {"flexion": ((0, 1), "radial"), "adduction": ((2, 1), "volar")}
+_PLANES = {
+    "flexion": ((0, 1), "radial"),
+    "adduction": ((2, 1), "volar"),
+    "joints": ((0, 1), "radial"),  # the finger flexes in the X0-Y0 plane
+    "periodic": ((0, 1), "radial"),
+}
 # Views of {0} as 2 x 3 matrices: rows are the screen's right and up directions. The
 # planar ones look along an axis of {0}; "oblique" is matplotlib's default 3-D camera
 # (azimuth -60 deg, elevation 30 deg) on the axes (X0, Z0, Y0), orthographic.

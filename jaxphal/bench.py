@@ -410,9 +410,27 @@ def bench_gains(args) -> dict:
     return rows
 
 
+def bench_finger(args) -> dict:
+    """`simulate`'s table for the index finger's grasp (docs/model.md Sec. 11): three
+    segments, six MTUs with via points; with its state size."""
+    import argparse
+
+    from jax.flatten_util import ravel_pytree
+
+    from ._dynamics import initial_state
+
+    cfg = load_config("finger")
+    size = int(ravel_pytree(initial_state(cfg.params, energy=False))[0].size)
+    print(f"\n== finger: {cfg.params.n_segment} segments, {cfg.params.n_mtu} MTUs, {size} states")
+    rows = bench_simulate(argparse.Namespace(**{**vars(args), "config": "finger"}))
+    rows["state_size"] = size
+    return rows
+
+
 SECTIONS = {
     "startup": bench_startup,
     "simulate": bench_simulate,
+    "finger": bench_finger,
     "grad": bench_grad,
     "sweep": bench_sweep,
     "gains": bench_gains,

@@ -2,11 +2,12 @@
 
 Written apart from the JAX package and not importing it: it reads the TOML config
 itself, keeps its own flat state layout, and integrates with `scipy.integrate.solve_ivp`
-(Radau, vectorised right-hand side so the finite-difference Jacobian is cheap).
+(Radau by default; the right-hand side is vectorised, so a finite-difference Jacobian
+costs one call: `Model.jac`, which `simulate` hands to Radau and BDF).
 
 The model is the chain of MODEL §11 (N segments in a tree, tendons routed over several
 joints); the paper's single phalange (§1-§8) is its one-segment instance and gives the
-same state layout and the same numbers as before.
+same state layout and the same right-hand side as before.
 
 State layout (N segments, n MTUs; 61 entries for one segment and four MTUs):
 
@@ -146,7 +147,7 @@ def params_from_dict(cfg: dict) -> RefParams:
     kind = tr["kind"]
     if kind not in TIP_KINDS + JOINT_KINDS:
         raise ValueError(f"trajectory.kind: unknown {kind!r}")
-    if kind in TIP_KINDS and len(cfg.get("command", {}).get("offsets", [])) > 0:
+    if len(cfg.get("command", {}).get("offsets", [])) > 0:
         raise NotImplementedError("the reference has no command.offsets")
 
     # MTU paths
@@ -445,7 +446,7 @@ class Model:
 
     def _mtu_loads(self, geom, fse, F, M):
         """Tendon tension on the real chain: F_SE (u_j - u_{j-1}) at every path point."""
-        for i, (pts, segs) in enumerate(self.P.paths):
+        for i, (_, segs) in enumerate(self.P.paths):
             q, u, _, _ = geom[i]
             nseg = len(u)
             for j, k in enumerate(segs):
@@ -581,7 +582,7 @@ class Model:
     def outputs(self, ts, Y):
         """Named outputs on the grid: COM, orientation, joint angles, tips, MTU states and
         forces (segment axis after time; MTU axis after time)."""
-        P, N, n = self.P, self.N, self.n
+        P, N = self.P, self.N
         out = {"t": ts}
         for name, off in (("virtual", self.off_virtual), ("real", self.off_real)):
             com, rot, ang, tip = [], [], [], []
@@ -612,7 +613,11 @@ class Model:
 
 
 def simulate(P: RefParams, rtol=1e-9, atol=1e-12, method="Radau"):
-    """Integrate from rest to t_end; returns a dict of named outputs on the save grid."""
+    """Integrate from rest to t_end; returns a dict of named outputs on the save grid:
+    t (T,); {real,virtual}_com, _angle, _segment_tip (T, N, 3); {real,virtual}_rot
+    (T, N, 3, 3); {real,virtual}_tip (T, 3), the last segment's tip; desired_angle
+    (T, N, 3) for the joint kinds; per MTU (T, n): q_se, q_pe, eps, f_se, f_pe, f_cf,
+    f_de, eps_dot, tendon_length (path length), virtual_tendon_length; nfev."""
     model = Model(P)
     ts = np.linspace(0.0, P.t_end, int(round(P.t_end / P.save_dt)) + 1)
     # Integrate piecewise across the jump of the commanded velocity at t_start

@@ -43,7 +43,7 @@ def test_finger_tracks_its_joint_paths_and_closes_the_energy_balance(case):
 def test_finger_rotations_stay_orthonormal():
     rot = finger().real_rot
     err = np.abs(np.einsum("tkji,tkjl->tkil", rot, rot) - np.eye(3)).max()
-    assert err < 1e-9
+    assert err < 1e-6  # the solver's rtol 1e-6 (measured 1.1e-7)
 
 
 def test_grasp_shortens_the_flexors_and_lengthens_the_extensors():
@@ -141,26 +141,48 @@ def test_one_segment_as_a_list_is_the_paper_phalange():
     assert int(a.stats.num_steps) == int(b.stats.num_steps)
 
 
-def test_jit_vmap_and_grad_compose_on_the_finger():
-    """A vmapped, jitted batch of finger solves, and a reverse-mode gradient through one
-    that agrees with a central finite difference."""
+def test_jit_and_vmap_compose_on_the_finger():
+    """A jitted, vmapped batch of finger solves over K_P gives each member its own
+    answer, the same as a solve on its own."""
     config = jp.load_config(FINGER, {"sim.t_end": 0.2, "sim.save_dt": 0.05})
 
-    def loss(kp, rollout=False):
+    def effort(kp):
         params = jp.set_param(config.params, "controller.kp", kp)
-        if rollout:
-            traj = jp.rollout(params, config.options)
-        else:
-            traj = jp.solve(params, config.options, throw=False)
-        return m.effort(traj) * 1e6
+        return m.effort(jp.solve(params, config.options, throw=False))
 
-    values = jax.jit(jax.vmap(loss))(jnp.array([5e3, 8e3]))
-    assert np.isfinite(values).all() and values[0] != values[1]
-    f = jax.jit(lambda kp: loss(kp, rollout=True))
-    grad = jax.grad(f)(6.7e3)
-    h = 1.0
-    fd = (f(6.7e3 + h) - f(6.7e3 - h)) / (2 * h)
-    assert grad == pytest.approx(fd, rel=1e-3)
+    kps = jnp.array([5e3, 8e3])
+    batch = np.asarray(jax.jit(jax.vmap(effort))(kps))
+    alone = float(jax.jit(effort)(kps[1]))
+    assert np.isfinite(batch).all() and batch[0] != batch[1]
+    assert batch[1] == pytest.approx(alone, rel=1e-6)
+
+
+@pytest.mark.slow
+def test_finger_gradient_matches_finite_differences():
+    """Reverse-mode d tracking / d log(K_P, R_D) through a finger solve against central
+    differences, both at tight tolerances (as tests/test_gradients.py for the phalange)."""
+    tight = {
+        "sim.t_end": 0.3,
+        "sim.save_dt": 0.05,
+        "solver.rtol": 1e-10,
+        "solver.atol": 1e-13,
+        "solver.max_steps": 100_000,
+        "sim.energy": False,
+    }
+    config = jp.load_config(FINGER, tight)
+
+    def loss(z):
+        kp, rd = jnp.exp(z)
+        p = jp.set_param(jp.set_param(config.params, "controller.kp", kp), "controller.rd", rd)
+        return m.tracking_mse_mm2(jp.rollout(p, config.options)) * 1e6
+
+    f = jax.jit(loss)
+    z = jnp.log(jnp.array([6.7e3, 20.0]))
+    ad = np.asarray(jax.jit(jax.grad(loss))(z))
+    h = 1e-3
+    fd = np.array([(f(z + e) - f(z - e)) / (2 * h) for e in h * jnp.eye(2)])
+    assert np.isfinite(ad).all() and np.abs(fd).min() > 0
+    np.testing.assert_allclose(ad, fd, rtol=1e-3)
 
 
 BAD = [
@@ -228,3 +250,33 @@ def test_zero_length_leg_is_refused():
         ConfigError, match=r"mtu.via\[0\]\[1\]: coincides with mtu.via\[0\]\[0\] at rest"
     ):
         jp.load_config(FINGER, {"mtu.via": via})
+
+
+# A grasp compressed to 3 s: the SciPy reference takes minutes per simulated second of
+# the finger (a 3-segment right-hand side in NumPy costs ~4 ms).
+SHORT_GRASP = {
+    "trajectory.t_start": 0.5,
+    "trajectory.rise": 1.0,
+    "trajectory.dwell": 0.5,
+    "trajectory.fall": 1.0,
+    "sim.t_end": 3.0,
+    "sim.save_dt": 0.01,
+}
+REF_COM_MM = 0.01  # per-segment COM and tip agreement [mm], as for the phalange
+REF_EXT_RTOL = 0.01  # tendon lengths and SE forces: max |error| / swing per MTU
+
+
+@pytest.mark.slow  # ~15 min: the reference
+def test_finger_matches_the_reference():
+    import reference
+
+    ours = jax.tree_util.tree_map(np.asarray, jp.simulate(jp.load_config(FINGER, SHORT_GRASP)))
+    ref = reference.simulate(reference.load(FINGER, SHORT_GRASP), 1e-9, 1e-11, "LSODA")
+    for name in ("real_com", "virtual_com", "real_segment_tip"):
+        err_mm = np.abs(getattr(ours, name) - ref[name]).max() * 1e3
+        assert err_mm < REF_COM_MM, (name, err_mm)
+    np.testing.assert_allclose(ours.real_angle, ref["real_angle"], atol=1e-5)
+    for name in ("tendon_length", "virtual_tendon_length", "f_se", "q_se", "q_pe"):
+        swing = np.abs(ref[name] - ref[name][0]).max(axis=0)
+        rel = (np.abs(getattr(ours, name) - ref[name]).max(axis=0) / swing).max()
+        assert rel < REF_EXT_RTOL, (name, rel)

@@ -143,7 +143,7 @@ def test_budget_stops_a_long_solve_and_keeps_what_it_reached(capsys, tmp_path):
     cfg = jp.load_config("flexion_fast", {"controller.kp": 1e4, "solver.max_steps": 100000})
     traj = jp.simulate(cfg, throw=False, budget_s=0.3)
     assert jp.status(traj.stats.result) == "budget"
-    reached = np.isfinite(np.asarray(traj.real_com)).all(axis=1)
+    reached = np.isfinite(np.asarray(traj.real_tip)).all(axis=1)
     assert 1 < reached.sum() < len(reached) and reached[: reached.sum()].all()
     with pytest.raises(jp.SimulationError, match="its wall-clock budget ran out"):
         jp.simulate(cfg, budget_s=0.3)
@@ -237,7 +237,18 @@ def test_cases_by_name_from_any_directory(capsys, tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)  # no configs/ here: the cases are package data
     assert main(["cases"]) == 0
     listed = [line.split()[0] for line in capsys.readouterr().out.splitlines()]
-    assert listed == jp.case_names() == ["adduction", "circumduction", "flexion", "flexion_fast"]
+    assert (
+        listed
+        == jp.case_names()
+        == [
+            "adduction",
+            "circumduction",
+            "finger",
+            "finger_tap",
+            "flexion",
+            "flexion_fast",
+        ]
+    )
     assert jp.load_config("flexion").options == jp.load_config(FLEX).options
     code, err = _run(capsys, "simulate", "flexon", "-q")
     assert code == 2

@@ -334,7 +334,7 @@ def test_divergence_terminates_with_reason(track):
     hard = eqx.tree_at(lambda x: x.plant.mtu.q_se, s, s.plant.mtu.q_se.at[0].set(1e-4))  # 16 N
     assert envs.REASONS[int(divergence(hard, params))] == "tendon_force"
     # A phalange flopped over (tendon lengths far from the start lengths).
-    flip = eqx.tree_at(lambda x: x.plant.real.rot, s, jnp.diag(jnp.array([1.0, -1.0, -1.0])))
+    flip = eqx.tree_at(lambda x: x.plant.real.rot, s, jnp.diag(jnp.array([1.0, -1.0, -1.0]))[None])
     assert envs.REASONS[int(divergence(flip, params))] == "tendon_length"
     # The start state itself is sane.
     assert int(divergence(s, params)) == 0

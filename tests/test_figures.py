@@ -29,7 +29,10 @@ class _Traj(NamedTuple):  # the fields of jaxphal's Trajectory that the figures 
     virtual_com: np.ndarray
     real_tip: np.ndarray
     virtual_tip: np.ndarray
+    real_segment_tip: np.ndarray  # (t, segments, 3)
+    virtual_segment_tip: np.ndarray
     insertion: np.ndarray
+    path: np.ndarray  # (t, n, points, 3)
     origins: np.ndarray
     q_se: np.ndarray
     q_pe: np.ndarray
@@ -59,16 +62,20 @@ def _flexion(n=121, t_end=2.0, length=0.04):
     f = 0.005 + 0.002 * np.outer(np.sin(theta), [1, 1, -1, -1])
     e = np.cumsum(f.sum(1)) * 1e-4
     energy = _Energy({"se": 0.5 * e}, {"de": 0.5 * e}, {"mtc": e}, 1e-9 * np.sin(t))
+    path = np.stack([np.broadcast_to(origins, insertion.shape), insertion], axis=2)
     return _Traj(
         t,
         theta,
         tip,
         tip,
-        tip / 2,
-        vtip / 2,
+        tip[:, None] / 2,
+        vtip[:, None] / 2,
         tip,
         vtip,
+        tip[:, None],
+        vtip[:, None],
         insertion,
+        path,
         origins,
         f / 1.6e5,
         f / 1e3,

@@ -32,6 +32,6 @@ def test_energy_residual_shrinks_with_tolerance():
 def test_rotation_stays_orthonormal(case):
     tr = simulated(case)
     for rot in (tr.real_rot, tr.virtual_rot):
-        gram = np.einsum("tji,tjk->tik", rot, rot)
+        gram = np.einsum("...ji,...jk->...ik", rot, rot)
         assert np.abs(gram - np.eye(3)).max() < ORTHO_TOL
         assert np.abs(np.linalg.det(rot) - 1).max() < ORTHO_TOL

@@ -19,8 +19,8 @@ TRACK_TOL_MM = {"flexion": 1e-3, "adduction": 1e-3, "circumduction": 0.1}
 def test_real_com_tracks_virtual_com(case):
     """Figs. 8, 14, 19: the real COM follows the virtual COM."""
     tr = simulated(case)
-    err = np.linalg.norm(tr.real_com - tr.virtual_com, axis=1)
-    excursion = np.linalg.norm(tr.virtual_com - tr.virtual_com[0], axis=1).max()
+    err = np.linalg.norm(tr.real_com - tr.virtual_com, axis=-1)
+    excursion = np.linalg.norm(tr.virtual_com - tr.virtual_com[0], axis=-1).max()
     assert excursion > 5e-3  # the phalange really moves (> 5 mm)
     assert err.max() * 1e3 < TRACK_TOL_MM[case], f"{case}: gap {err.max() * 1e3:.3g} mm"
 
