@@ -412,7 +412,8 @@ def bench_gains(args) -> dict:
 
 def bench_finger(args) -> dict:
     """`simulate`'s table for the index finger's grasp (docs/model.md Sec. 11): three
-    segments, six MTUs with via points; with its state size."""
+    segments, six MTUs with via points; with its state size. Without the SciPy
+    reference: on the finger it takes over half an hour (docs/performance.md)."""
     import argparse
 
     from jax.flatten_util import ravel_pytree
@@ -422,7 +423,8 @@ def bench_finger(args) -> dict:
     cfg = load_config("finger")
     size = int(ravel_pytree(initial_state(cfg.params, energy=False))[0].size)
     print(f"\n== finger: {cfg.params.n_segment} segments, {cfg.params.n_mtu} MTUs, {size} states")
-    rows = bench_simulate(argparse.Namespace(**{**vars(args), "config": "finger"}))
+    finger = {**vars(args), "config": "finger", "skip_reference": True}
+    rows = bench_simulate(argparse.Namespace(**finger))
     rows["state_size"] = size
     return rows
 
