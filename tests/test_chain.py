@@ -109,7 +109,8 @@ def _torque_balance(lengths, masses, k, g):
     return sol.x
 
 
-@pytest.mark.parametrize("n", [2, 3])
+# The three-segment chain in the slow suite only (~45 s): CI keeps to its 20 minutes.
+@pytest.mark.parametrize("n", [2, pytest.param(3, marks=pytest.mark.slow)])
 def test_chain_settles_to_the_static_equilibrium_of_its_joint_springs(n):
     config = _chain_without_mtus(n)
     traj = jp.simulate(config)
