@@ -187,6 +187,13 @@ def test_finger_gradient_matches_finite_differences():
     np.testing.assert_allclose(ad, fd, rtol=1e-3)
 
 
+def _via_segments(i: int, segments: list) -> list:
+    """The finger's via_segment with MTU i's replaced by `segments`."""
+    out = [[0, 0, 1, 1], [0, 0], [0, 0, 1, 1], [0, 0], [0, 0, 1, 1], [0, 0, 1, 1]]
+    out[i] = segments
+    return out
+
+
 BAD = [
     ({"phalange.parent": [-1, 2, 1]}, "phalange.parent[1]: must be -1 (the ground) or an earlier"),
     ({"phalange.parent": [-1, 0, 5]}, "phalange.parent[2]: must be -1 (the ground) or an earlier"),
@@ -197,34 +204,13 @@ BAD = [
     ({"mtu.insertion_segment": [2, 1, 2, 1, 2]}, "mtu.insertion_segment: 5 entries for 6 MTUs"),
     ({"mtu.insertion_segment": [2, 1, 2, 1, 2, 3]}, "mtu.insertion_segment[5]: must be 0..2"),
     ({"mtu.origin_segment": [-2, -1, -1, -1, -1, -1]}, "mtu.origin_segment[0]: must be -1..2"),
+    ({"mtu.via_segment": _via_segments(0, [0, 0, 1, 2])}, ""),
     (
-        {
-            "mtu.via_segment": [
-                [0, 0, 1, 2],
-                [0, 0],
-                [0, 0, 1, 1],
-                [0, 0],
-                [0, 0, 1, 1],
-                [0, 0, 1, 1],
-            ]
-        },
-        "",
-    ),
-    (
-        {
-            "mtu.via_segment": [
-                [0, 0, 1, 1],
-                [0, 2],
-                [0, 0, 1, 1],
-                [0, 0],
-                [0, 0, 1, 1],
-                [0, 0, 1, 1],
-            ]
-        },
+        {"mtu.via_segment": _via_segments(1, [0, 2])},
         "mtu.via_segment[1][1]: segment 2 is not on MTU 1's path",
     ),
     (
-        {"mtu.via_segment": [[0, 0, 1], [0, 0], [0, 0, 1, 1], [0, 0], [0, 0, 1, 1], [0, 0, 1, 1]]},
+        {"mtu.via_segment": _via_segments(0, [0, 0, 1])},
         "mtu.via_segment[0]: 3 segments for 4 via points",
     ),
     (
