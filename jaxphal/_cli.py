@@ -146,8 +146,9 @@ def _summary_values(traj) -> dict:
     return out
 
 
-def summary(traj, config, timings: dict) -> dict:
-    """`summary.json` of a simulated case: errors, forces, solver steps, timings [s]."""
+def summary(traj, config, timings: dict, case: str) -> dict:
+    """`summary.json` of a simulated case (`case`: its name): errors, forces, solver
+    steps, timings [s]."""
     import jax
     import numpy as np
 
@@ -160,7 +161,8 @@ def summary(traj, config, timings: dict) -> dict:
     )
     values = {k: np.asarray(v).tolist() for k, v in values.items()}
     out = {
-        "case": config.params.path.kind,
+        "case": case,
+        "kind": config.params.path.kind,
         "status": status(traj.stats.result),
         **values,
         "slack_mtus": [i + 1 for i, v in enumerate(values["f_se_min_n"]) if v <= 0.0],
@@ -177,6 +179,7 @@ def summary(traj, config, timings: dict) -> dict:
     }
     order = [
         "case",
+        "kind",
         "status",
         "tracking_rms_mm",
         "tracking_max_mm",
@@ -244,7 +247,8 @@ def cmd_simulate(args) -> int:
         traj = jax.tree_util.tree_map(
             lambda x: x[reached] if x.shape[:1] == reached.shape else x, traj
         )
-    info = summary(traj, config, timings)  # timings filled in below, before writing
+    # timings filled in below, before writing
+    info = summary(traj, config, timings, Path(args.config).stem)
     if stopped:
         info["t_reached"] = float(traj.t[-1])
     with staged_dir(out, owned=SIMULATE_OUTPUTS) as tmp:
@@ -272,10 +276,15 @@ def cmd_simulate(args) -> int:
             code=EXIT_FAILED,
         )
     if not args.quiet:
+        path = (
+            f"tip RMS {info['tip_rms_mm']:.3g} mm"
+            if "tip_rms_mm" in info
+            else f"joint angles RMS {info['angle_rms_deg']:.3g} deg"
+        )
         print(
-            f"{info['case']}: tracking RMS {info['tracking_rms_mm']:.3g} mm, tip RMS "
-            f"{info['tip_rms_mm']:.3g} mm, {info['solver']['name']} {info['solver']['steps']} "
-            f"steps, solve {timings['solve']:.2f} s -> {out}/"
+            f"{info['case']}: tracking RMS {info['tracking_rms_mm']:.3g} mm, {path}, "
+            f"{info['solver']['name']} {info['solver']['steps']} steps, "
+            f"solve {timings['solve']:.2f} s -> {out}/"
         )
     return 0
 

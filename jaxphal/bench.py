@@ -6,6 +6,8 @@ Sections (``--only``):
 - ``simulate``: one warm 60 s flexion solve and its compile time with Rodas4 and with
   Kvaerno5, next to the test suite's NumPy/SciPy reference (tests/reference.py, source
   checkouts) at the same tolerances;
+- ``finger``: ``simulate``'s table for the index finger's 30 s grasp, with its state
+  size, and the grasp compressed to 1 s next to the SciPy reference (BDF);
 - ``grad``: forward- and reverse-mode gradients of the 60 s flexion loss with respect to
   K_P and R_D, as multiples of one forward solve, with compile times (JAX's tracing and
   lowering, and XLA's compile, apart);
@@ -66,19 +68,21 @@ def best_of(fn, repeats: int) -> float:
     return best_of_each({None: fn}, repeats)[None]
 
 
-def reference_times(config_path, options, repeats: int) -> dict[str, float]:
-    """Best-of-`repeats` wall time [s] of the SciPy reference (LSODA, Radau) at the
-    solver tolerances of `options`."""
+def reference_times(
+    config_path, options, repeats: int, overrides=None, methods=("LSODA", "Radau")
+) -> dict[str, float]:
+    """Best-of-`repeats` wall time [s] of the SciPy reference (each of `methods`) on
+    `config_path` with `overrides`, at the solver tolerances of `options`."""
     from ._config import case_path
 
     ref = _reference_module()
-    params = ref.load(case_path(config_path))
+    params = ref.load(case_path(config_path), overrides)
     return {
         method: best_of(
             lambda m=method: ref.simulate(params, rtol=options.rtol, atol=options.atol, method=m),
             repeats,
         )
-        for method in ("LSODA", "Radau")
+        for method in methods
     }
 
 
@@ -410,22 +414,58 @@ def bench_gains(args) -> dict:
     return rows
 
 
+# The finger's grasp compressed to 1 s for the SciPy reference, which takes minutes per
+# simulated second of the finger (docs/performance.md).
+FINGER_SHORT = {
+    "trajectory.t_start": 0.2,
+    "trajectory.rise": 0.3,
+    "trajectory.dwell": 0.1,
+    "trajectory.fall": 0.3,
+    "sim.t_end": 1.0,
+}
+
+
 def bench_finger(args) -> dict:
     """`simulate`'s table for the index finger's grasp (docs/model.md Sec. 11): three
-    segments, six MTUs with via points; with its state size. Without the SciPy
-    reference: on the finger it takes over half an hour (docs/performance.md)."""
+    segments, six MTUs with via points; with its state size. Then the grasp compressed
+    to 1 s, Rodas4 next to the SciPy reference (BDF with its Jacobian, ~3 minutes) at
+    the same tolerances."""
     import argparse
 
     from jax.flatten_util import ravel_pytree
 
     from ._dynamics import initial_state
+    from ._solve import _solve_for
 
     cfg = load_config("finger")
     size = int(ravel_pytree(initial_state(cfg.params, energy=False))[0].size)
     print(f"\n== finger: {cfg.params.n_segment} segments, {cfg.params.n_mtu} MTUs, {size} states")
     finger = {**vars(args), "config": "finger", "skip_reference": True}
-    rows = bench_simulate(argparse.Namespace(**finger))
-    rows["state_size"] = size
+    rows = {"grasp": bench_simulate(argparse.Namespace(**finger)), "state_size": size}
+    if args.skip_reference:
+        return rows
+    short = load_config("finger", FINGER_SHORT)
+    compiled = _solve_for(short.options).lower(short.params).compile()
+    steps = int(compiled(short.params).stats.num_steps)
+    times = {"jaxphal rodas4": best_of(lambda: compiled(short.params), args.repeats)}
+    times |= {
+        f"SciPy reference ({method})": t
+        for method, t in reference_times(
+            "finger", short.options, 1, FINGER_SHORT, ("BDF", "Radau")
+        ).items()
+    }
+    print(
+        f"\n== finger: the grasp in {short.options.t_end:g} s, rtol = {short.options.rtol:g}, "
+        f"atol = {short.options.atol:g} (jaxphal {steps} steps, best of {args.repeats}; "
+        "the reference once)"
+    )
+    print(f"{'':38s} {'warm [s]':>10s} {'x rodas4':>9s}")
+    base = times["jaxphal rodas4"]
+    for label, t in times.items():
+        print(f"{label:38s} {t:10.3f} {t / base:8.0f}x")
+    rows["short_grasp"] = {
+        label: {"warm_s": t, "ratio_vs_jaxphal": t / base} for label, t in times.items()
+    }
     return rows
 
 

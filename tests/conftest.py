@@ -20,6 +20,16 @@ os.environ["JAXPHAL_CACHE_DIR"] = tempfile.mkdtemp(prefix="jaxphal-test-cache-")
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 CONFIGS = ROOT / "configs"
 CASES = ("flexion", "adduction", "circumduction")
+# What `jaxphal simulate` writes into figures/, in order (README).
+FIGURE_FILES = [
+    "desired_angle.png",
+    "postures.png",
+    "com.png",
+    "mtc_se.png",
+    "pe.png",
+    "energy.png",
+    "animation.gif",
+]
 
 
 def config_path(case: str) -> pathlib.Path:

@@ -5,6 +5,7 @@ one-line errors for bad chain input."""
 from __future__ import annotations
 
 import functools
+import json
 
 import jax
 import jax.numpy as jnp
@@ -13,13 +14,18 @@ import pytest
 from scipy.optimize import root
 
 import jaxphal as jp
-from conftest import config_path
+from conftest import FIGURE_FILES, config_path
 from jaxphal import _metrics as m
+from jaxphal._cli import main
 from jaxphal._config import ConfigError
 
 FINGER = config_path("finger")
 ENERGY_RTOL = 1e-5  # energy balance closure, relative to the work put in
 TRACK_MM = 0.05  # real vs virtual COM, every segment [mm]
+# Circumduction's desired joint velocity jumps at the start (as eq. 27's tip velocity):
+# the real finger lags by up to 0.088 mm for ~0.1 s, then tracks within 0.022 mm
+# (measured 2026-12-16).
+TRACK_JUMP_MM = 0.1
 ANGLE_DEG = 0.5  # real joint angles vs the joint paths [deg]
 
 
@@ -28,16 +34,43 @@ def finger(case: str = "finger"):
     return jax.tree_util.tree_map(np.asarray, jp.simulate(jp.load_config(config_path(case))))
 
 
-@pytest.mark.parametrize("case", ["finger", "finger_tap"])
-def test_finger_tracks_its_joint_paths_and_closes_the_energy_balance(case):
+@pytest.mark.parametrize(
+    "case, track_mm",
+    [("finger", TRACK_MM), ("finger_tap", TRACK_MM), ("finger_circumduction", TRACK_JUMP_MM)],
+)
+def test_finger_tracks_its_joint_paths_and_closes_the_energy_balance(case, track_mm):
     traj = finger(case)
     assert traj.real_com.shape[1:] == (3, 3) and traj.q_se.shape[1] == 6
     assert m.energy_residual(traj) < ENERGY_RTOL
-    assert m.tracking_max_mm(traj) < TRACK_MM
+    assert m.tracking_max_mm(traj) < track_mm
+    t_start = float(jp.load_config(config_path(case)).params.path.t_start)
+    err_mm = np.linalg.norm(traj.real_com - traj.virtual_com, axis=-1)[traj.t > t_start + 0.5]
+    assert err_mm.max() * 1e3 < TRACK_MM
     assert m.angle_max_deg(traj) < ANGLE_DEG
     # The motion happens: the joints turn by what the paths ask (grasp: 60/70/45 deg).
     want = np.degrees(np.abs(traj.desired_angle).max(axis=0))
     assert np.degrees(np.abs(traj.real_angle).max(axis=0)) == pytest.approx(want, abs=ANGLE_DEG)
+
+
+def test_simulate_finger_writes_its_outputs_and_figures(tmp_path, capsys):
+    """`jaxphal simulate` on a chain: per-segment columns, joint-angle errors in the
+    summary and its line, the figures and the animation."""
+    out = tmp_path / "circ"
+    argv = ["simulate", "finger_circumduction", "--out", str(out), "--set", "sim.t_end=11.0"]
+    assert main(argv) == 0
+    assert "finger_circumduction: tracking RMS" in capsys.readouterr().out
+    head = (out / "trajectory.csv").read_text().splitlines()[0].split(",")
+    for name in ("real_com", "virtual_com", "real_segment_tip", "real_angle", "virtual_angle"):
+        assert {f"{name}_{k}_{a}" for k in (1, 2, 3) for a in "xyz"} <= set(head)
+    for name in ("q_se", "q_pe", "f_se", "f_pe", "f_cf", "eps", "f_de", "tendon_length"):
+        assert {f"{name}_{i}" for i in range(1, 7)} <= set(head)
+    data = np.loadtxt(out / "trajectory.csv", delimiter=",", skiprows=1)
+    assert data.shape == (1101, len(head)) and np.isfinite(data).all()
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["case"] == "finger_circumduction" and summary["kind"] == "periodic"
+    assert summary["angle_max_deg"] < ANGLE_DEG and "tip_rms_mm" not in summary
+    figures = {p.name for p in (out / "figures").iterdir()}
+    assert figures == set(FIGURE_FILES)
 
 
 def test_finger_rotations_stay_orthonormal():
@@ -159,34 +192,6 @@ def test_jit_and_vmap_compose_on_the_finger():
     assert batch[1] == pytest.approx(alone, rel=1e-5)
 
 
-@pytest.mark.slow
-def test_finger_gradient_matches_finite_differences():
-    """Reverse-mode d tracking / d log(K_P, R_D) through a finger solve against central
-    differences, both at tight tolerances (as tests/test_gradients.py for the phalange)."""
-    tight = {
-        "sim.t_end": 0.3,
-        "sim.save_dt": 0.05,
-        "solver.rtol": 1e-10,
-        "solver.atol": 1e-13,
-        "solver.max_steps": 100_000,
-        "sim.energy": False,
-    }
-    config = jp.load_config(FINGER, tight)
-
-    def loss(z):
-        kp, rd = jnp.exp(z)
-        p = jp.set_param(jp.set_param(config.params, "controller.kp", kp), "controller.rd", rd)
-        return m.tracking_mse_mm2(jp.rollout(p, config.options)) * 1e6
-
-    f = jax.jit(loss)
-    z = jnp.log(jnp.array([6.7e3, 20.0]))
-    ad = np.asarray(jax.jit(jax.grad(loss))(z))
-    h = 1e-3
-    fd = np.array([(f(z + e) - f(z - e)) / (2 * h) for e in h * jnp.eye(2)])
-    assert np.isfinite(ad).all() and np.abs(fd).min() > 0
-    np.testing.assert_allclose(ad, fd, rtol=1e-3)
-
-
 def _via_segments(i: int, segments: list) -> list:
     """The finger's via_segment with MTU i's replaced by `segments`."""
     out = [[0, 0, 1, 1], [0, 0], [0, 0, 1, 1], [0, 0], [0, 0, 1, 1], [0, 0, 1, 1]]
@@ -240,36 +245,55 @@ def test_zero_length_leg_is_refused():
         jp.load_config(FINGER, {"mtu.via": via})
 
 
-# The grasp compressed to 5 s (the real finger still within 0.3 deg of the joint paths):
-# the SciPy reference takes about a minute per simulated second of the finger (its
-# 3-segment right-hand side in NumPy costs ~4 ms; BDF with its vectorised Jacobian).
-SHORT_GRASP = {
-    "trajectory.t_start": 0.5,
-    "trajectory.rise": 2.0,
-    "trajectory.dwell": 0.5,
-    "trajectory.fall": 2.0,
-    "sim.t_end": 5.0,
-    "sim.save_dt": 0.01,
+# The finger's three motions made short for the SciPy reference, which takes one to two
+# minutes per simulated second of the finger (its 3-segment right-hand side in NumPy
+# costs ~4 ms; BDF with its vectorised Jacobian): the grasp compressed to 5 s (the real
+# finger still within 0.3 deg of the joint paths), two taps at 2 Hz, one circle in 1 s.
+SHORT = {
+    "finger": {
+        "trajectory.t_start": 0.5,
+        "trajectory.rise": 2.0,
+        "trajectory.dwell": 0.5,
+        "trajectory.fall": 2.0,
+        "sim.t_end": 5.0,
+        "sim.save_dt": 0.01,
+    },
+    "finger_tap": {
+        "trajectory.t_start": 0.5,
+        "trajectory.frequency": 2.0,
+        "sim.t_end": 1.5,
+        "sim.save_dt": 0.01,
+    },
+    "finger_circumduction": {
+        "trajectory.t_start": 0.5,
+        "trajectory.frequency": 1.0,
+        "sim.t_end": 1.5,
+        "sim.save_dt": 0.01,
+    },
 }
 REF_COM_MM = 0.01  # per-segment COM and tip agreement [mm], as for the phalange
 REF_ANGLE = REF_COM_MM * 1e-3 / 0.045  # joint angles [rad]: moves the MCP's tip by REF_COM_MM
 REF_EXT_RTOL = 0.01  # path lengths, q_SE, q_PE: max |error| / swing per MTU
+RESOLVABLE = 0.01  # MTUs whose swing is below this fraction of the largest are left out
 
 
-@pytest.mark.slow  # ~6 min: the reference
-def test_finger_matches_the_reference():
+@pytest.mark.slow  # 3-8 min each: the reference
+@pytest.mark.parametrize("case", list(SHORT))
+def test_finger_matches_the_reference(case):
     import reference
 
-    ours = jax.tree_util.tree_map(np.asarray, jp.simulate(jp.load_config(FINGER, SHORT_GRASP)))
-    ref = reference.simulate(reference.load(FINGER, SHORT_GRASP), 1e-9, 1e-11, "BDF")
+    path, short = config_path(case), SHORT[case]
+    ours = jax.tree_util.tree_map(np.asarray, jp.simulate(jp.load_config(path, short)))
+    ref = reference.simulate(reference.load(path, short), 1e-9, 1e-11, "BDF")
     for name in ("real_com", "virtual_com", "real_segment_tip"):
         err_mm = np.abs(getattr(ours, name) - ref[name]).max() * 1e3
         assert err_mm < REF_COM_MM, (name, err_mm)
     np.testing.assert_allclose(ours.real_angle, ref["real_angle"], atol=REF_ANGLE)
-    # F_SE = K_SE max(q_SE, 0) is compared through q_SE: on the return the near-slack
-    # interossei snap taut for ~10 ms, and the peak of such a snap differs by ~7%
-    # (0.048 vs 0.051 N, 14% of the DI's swing; measured 2026-12-16).
+    # F_SE = K_SE max(q_SE, 0) is compared through q_SE: on the grasp's return the
+    # near-slack interossei snap taut for ~10 ms, and the peak of such a snap differs by
+    # ~7% (0.048 vs 0.051 N, 14% of the DI's swing; measured 2026-12-16).
     for name in ("tendon_length", "virtual_tendon_length", "q_se", "q_pe"):
         swing = np.abs(ref[name] - ref[name][0]).max(axis=0)
-        rel = (np.abs(getattr(ours, name) - ref[name]).max(axis=0) / swing).max()
-        assert rel < REF_EXT_RTOL, (name, rel)
+        moving = swing >= RESOLVABLE * swing.max()
+        rel = np.abs(getattr(ours, name) - ref[name]).max(axis=0)[moving] / swing[moving]
+        assert rel.max() < REF_EXT_RTOL, (name, rel)

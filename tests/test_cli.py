@@ -244,6 +244,7 @@ def test_cases_by_name_from_any_directory(capsys, tmp_path, monkeypatch):
             "adduction",
             "circumduction",
             "finger",
+            "finger_circumduction",
             "finger_tap",
             "flexion",
             "flexion_fast",

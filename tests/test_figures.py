@@ -10,6 +10,7 @@ from typing import NamedTuple
 import numpy as np
 from PIL import Image
 
+from conftest import FIGURE_FILES
 from jaxphal import _figures as F
 
 
@@ -89,15 +90,7 @@ def _flexion(n=121, t_end=2.0, length=0.04):
 def test_write_all_writes_every_file_and_a_moving_gif(tmp_path):
     traj = _flexion()
     names = F.write_all(traj, tmp_path, "flexion", gif=True)
-    assert names == [
-        "desired_angle.png",
-        "postures.png",
-        "com.png",
-        "mtc_se.png",
-        "pe.png",
-        "energy.png",
-        "animation.gif",
-    ]
+    assert names == FIGURE_FILES
     assert sorted(p.name for p in tmp_path.iterdir()) == sorted(names)
     for name in names[:-1]:
         with Image.open(tmp_path / name) as im:

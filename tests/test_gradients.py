@@ -32,8 +32,8 @@ TIGHT = {
 }
 
 
-def _log_gain_loss(case):
-    cfg = jp.load_config(config_path(case), TIGHT)
+def _log_gain_loss(case, extra=()):
+    cfg = jp.load_config(config_path(case), {**TIGHT, **dict(extra)})
 
     def loss(log_gains, mode):
         kp, rd = jnp.exp(log_gains)
@@ -44,15 +44,16 @@ def _log_gain_loss(case):
 
 
 @functools.cache
-def _tight_fns(case):
-    """The tight-tolerance loss of log(K_P, R_D) and its forward-mode gradient, jitted."""
-    loss = _log_gain_loss(case)
+def _tight_fns(case, extra=()):
+    """The tight-tolerance loss of log(K_P, R_D) and its forward-mode gradient, jitted
+    (`extra`: more config overrides, as (key, value) pairs)."""
+    loss = _log_gain_loss(case, extra)
     return jax.jit(lambda z: loss(z, "forward")), jax.jit(jax.jacfwd(lambda z: loss(z, "forward")))
 
 
-def _check_against_fd(case, points):
-    f, g = _tight_fns(case)
-    h = 1e-3  # relative step in each gain
+def _check_against_fd(case, points, extra=(), h=1e-3):
+    """AD against central differences with relative step `h` in each gain."""
+    f, g = _tight_fns(case, extra)
     for kp, rd in points:
         z = jnp.log(jnp.array([kp, rd]))
         ad = np.asarray(g(z))
@@ -85,6 +86,27 @@ def test_gain_gradients_match_finite_differences_at_reference(case):
 )
 def test_gain_gradients_match_finite_differences_across_gains(case, points):
     _check_against_fd(case, points)
+
+
+# The finger's first 20 ms, the onset of the pre-tension: at rtol 1e-10 a forward-mode
+# gradient of the 159-state chain costs ~16 s here, a reverse-mode one ~60 s.
+FINGER_ONSET = (("sim.t_end", 0.02), ("sim.save_dt", 0.005))
+# Its tracking error is ~2 um RMS, and the solve's error (~1e-12 m on the COM) is ~1e-6
+# of the loss: a step of 1e-3 turns that into ~1e-3 of the gradient (FD moved by 0.7%
+# between steps of 1e-3 and 1e-4), a step of 1e-2 into ~1e-4, with truncation as small
+# (FD at 1e-2 and 3e-3 agree within 7e-4; measured 2026-12-16).
+FINGER_FD_STEP = 1e-2
+
+
+@pytest.mark.slow
+def test_finger_gain_gradients_match_finite_differences_in_both_modes():
+    """Forward mode against central differences, reverse mode against forward, on the
+    chain (docs/model.md Sec. 11), at the tight tolerances of the phalange's checks."""
+    _check_against_fd("finger", [(6700.0, 20.0)], FINGER_ONSET, h=FINGER_FD_STEP)
+    _, forward = _tight_fns("finger", FINGER_ONSET)
+    reverse = jax.jit(jax.grad(lambda z: _log_gain_loss("finger", FINGER_ONSET)(z, "reverse")))
+    z = jnp.log(jnp.array([6700.0, 20.0]))
+    np.testing.assert_allclose(reverse(z), forward(z), rtol=1e-7)
 
 
 def _toy_root(finder, a):
