@@ -7,6 +7,8 @@ figure in a pyplot window.
 
 from __future__ import annotations
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 
 from jaxphal import plant as phys
@@ -14,69 +16,51 @@ from jaxphal import plant as phys
 from . import _tasks as tasks
 
 
+@jax.jit
+def _scene(state, params):
+    """What a frame shows, in one compiled call [m]: the base and tip, the insertions,
+    the SE forces / F_max, the target and the episode's desired path (120 points)."""
+    ph = params.physics
+    r = phys.readout(state.plant, ph)
+    want = tasks.desired(state.task, state.t, ph.phalange.length)[0]
+    ts = jnp.linspace(0.0, params.horizon, 120)
+    path = jax.vmap(lambda t: tasks.desired(state.task, t, ph.phalange.length)[0])(ts)
+    return r.base[0], r.tip, r.insertion, r.f_se / params.f_max, want, path
+
+
 class Renderer:
+    """Draws frames on one matplotlib figure built at the first frame: its axes are drawn
+    once and kept as a background, each frame restores it and draws only the moving
+    lines on it (blitting: a few ms a frame instead of ~45)."""
+
     def __init__(self, mode: str, size=(640, 320)):
         self.mode = mode
         self.size = size
         self._fig = None
         self._window = None
 
-    def _figure(self):
+    def _build(self, env, params, n_mtu: int):
         from matplotlib.backends.backend_agg import FigureCanvasAgg
         from matplotlib.figure import Figure
 
         w, h = self.size
         fig = Figure(figsize=(w / 80, h / 80), dpi=80)
         FigureCanvasAgg(fig)
-        return fig
-
-    def draw(self, env, state, params):
-        ph = params.physics
-        r = phys.readout(state.plant, ph)
-        base, tip = np.asarray(r.base)[0], np.asarray(r.tip)
-        ins, org = np.asarray(r.insertion), np.asarray(ph.mtu.origins)
-        force = np.asarray(r.f_se) / float(params.f_max)
-        length = float(ph.phalange.length)
-        want = np.asarray(tasks.desired(state.task, state.t, ph.phalange.length)[0])
-        ts = np.linspace(0.0, float(params.horizon), 120)
-        path = np.stack(
-            [np.asarray(tasks.desired(state.task, t, ph.phalange.length)[0]) for t in ts]
-        )
-        if self._fig is None:
-            self._fig = self._figure()
-        fig = self._fig
-        fig.clear()
+        org = np.asarray(params.physics.mtu.origins) * 1e3
+        lim = 1.1 * float(params.physics.phalange.length) * 1e3
         views = (("side (along Z0)", 0, "X0 [mm]"), ("front (along X0)", 2, "Z0 [mm]"))
+        self._lines = []
         for i, (title, axis, label) in enumerate(views):
             ax = fig.add_subplot(1, 2, i + 1)
-            mm = 1e3
-            ax.plot(
-                path[:, axis] * mm,
-                path[:, 1] * mm,
-                color="0.75",
-                lw=1,
-                ls="--",
-                label="desired path",
-            )
-            for k in range(len(force)):
-                shade = min(max(force[k], 0.0), 1.0)
-                ax.plot(
-                    [org[k, axis] * mm, ins[k, axis] * mm],
-                    [org[k, 1] * mm, ins[k, 1] * mm],
-                    color=(0.9 * shade + 0.1, 0.2, 0.8 * (1 - shade)),
-                    lw=1.5,
-                )
-            ax.plot(
-                [base[axis] * mm, tip[axis] * mm],
-                [base[1] * mm, tip[1] * mm],
-                color="0.2",
-                lw=8,
-                solid_capstyle="round",
-                label="phalange",
-            )
-            ax.plot(org[:, axis] * mm, org[:, 1] * mm, "s", color="0.4", ms=4)
-            ax.plot(want[axis] * mm, want[1] * mm, "*", color="C1", ms=12, label="target")
-            lim = 1.1 * length * mm
+            moving = {"animated": True}
+            path = ax.plot([], [], color="0.75", lw=1, ls="--", label="desired path", **moving)[0]
+            mtus = [ax.plot([], [], lw=1.5, **moving)[0] for _ in range(n_mtu)]
+            bone = ax.plot(
+                [], [], color="0.2", lw=8, solid_capstyle="round", label="phalange", **moving
+            )[0]
+            ax.plot(org[:, axis], org[:, 1], "s", color="0.4", ms=4)
+            want = ax.plot([], [], "*", color="C1", ms=12, label="target", **moving)[0]
+            self._lines.append((axis, path, mtus, bone, want))
             ax.set_xlim(-lim, lim)
             ax.set_ylim(-0.15 * lim, lim)
             ax.set_aspect("equal")
@@ -85,9 +69,32 @@ class Renderer:
             ax.set_ylabel("Y0 [mm]", fontsize=8)
             ax.tick_params(labelsize=7)
         fig.axes[0].legend(fontsize=7, loc="lower left")
-        fig.suptitle(f"{env.name}  t = {float(state.t):.2f} s", fontsize=9)
+        self._title = fig.suptitle("", fontsize=9, animated=True)
         fig.tight_layout(rect=(0, 0, 1, 0.95))
         fig.canvas.draw()
+        self._background = fig.canvas.copy_from_bbox(fig.bbox)
+        self._fig = fig
+
+    def draw(self, env, state, params):
+        base, tip, ins, force, want, path = (np.asarray(x) for x in _scene(state, params))
+        base, tip, ins, want, path = (x * 1e3 for x in (base, tip, ins, want, path))  # mm
+        if self._fig is None:
+            self._build(env, params, len(force))
+        org = np.asarray(params.physics.mtu.origins) * 1e3
+        fig = self._fig
+        fig.canvas.restore_region(self._background)
+        for axis, path_line, mtus, bone, want_line in self._lines:
+            path_line.set_data(path[:, axis], path[:, 1])
+            for k, line in enumerate(mtus):
+                shade = min(max(float(force[k]), 0.0), 1.0)
+                line.set_data([org[k, axis], ins[k, axis]], [org[k, 1], ins[k, 1]])
+                line.set_color((0.9 * shade + 0.1, 0.2, 0.8 * (1 - shade)))
+            bone.set_data([base[axis], tip[axis]], [base[1], tip[1]])
+            want_line.set_data([want[axis]], [want[1]])
+            for line in (path_line, *mtus, bone, want_line):
+                line.axes.draw_artist(line)
+        self._title.set_text(f"{env.name}  t = {float(state.t):.2f} s")
+        fig.draw_artist(self._title)
         image = np.asarray(fig.canvas.buffer_rgba())[..., :3].copy()
         if self.mode == "human":
             self._show(image)

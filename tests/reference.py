@@ -29,6 +29,7 @@ from __future__ import annotations
 import math
 import tomllib
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 from scipy.integrate import solve_ivp
@@ -220,9 +221,26 @@ def params_from_dict(cfg: dict) -> RefParams:
     )
 
 
-def load(path: str, overrides: dict | None = None) -> RefParams:
+def _read(path) -> dict:
+    """A TOML config; `extends = "name"` takes the sections of configs/name.toml (beside
+    it), overridden key by key, a [trajectory] table as a whole."""
+    path = Path(path)
     with open(path, "rb") as f:
         cfg = tomllib.load(f)
+    base = cfg.pop("extends", None)
+    if base is None:
+        return cfg
+    merged = _read(path.parent / f"{base}.toml")
+    for section, table in cfg.items():
+        if section == "trajectory":
+            merged[section] = dict(table)
+        else:
+            merged.setdefault(section, {}).update(table)
+    return merged
+
+
+def load(path: str, overrides: dict | None = None) -> RefParams:
+    cfg = _read(path)
     for key, value in (overrides or {}).items():
         section, name = key.split(".")
         cfg.setdefault(section, {})[name] = value

@@ -248,7 +248,7 @@ def test_zero_length_leg_is_refused():
 # The finger's three motions made short for the SciPy reference, which takes one to two
 # minutes per simulated second of the finger (its 3-segment right-hand side in NumPy
 # costs ~4 ms; BDF with its vectorised Jacobian): the grasp compressed to 5 s (the real
-# finger still within 0.3 deg of the joint paths), two taps at 2 Hz, one circle in 1 s.
+# finger still within 0.3 deg of the joint paths), two taps, one circle in 1 s.
 SHORT = {
     "finger": {
         "trajectory.t_start": 0.5,
@@ -258,12 +258,7 @@ SHORT = {
         "sim.t_end": 5.0,
         "sim.save_dt": 0.01,
     },
-    "finger_tap": {
-        "trajectory.t_start": 0.5,
-        "trajectory.frequency": 2.0,
-        "sim.t_end": 1.5,
-        "sim.save_dt": 0.01,
-    },
+    "finger_tap": {"trajectory.t_start": 0.5, "sim.t_end": 2.5, "sim.save_dt": 0.01},
     "finger_circumduction": {
         "trajectory.t_start": 0.5,
         "trajectory.frequency": 1.0,
@@ -273,27 +268,41 @@ SHORT = {
 }
 REF_COM_MM = 0.01  # per-segment COM and tip agreement [mm], as for the phalange
 REF_ANGLE = REF_COM_MM * 1e-3 / 0.045  # joint angles [rad]: moves the MCP's tip by REF_COM_MM
-REF_EXT_RTOL = 0.01  # path lengths, q_SE, q_PE: max |error| / swing per MTU
+REF_EXT_RTOL = 0.01  # path lengths, q_PE (and tight: q_SE, F_SE): max |error| / swing per MTU
 RESOLVABLE = 0.01  # MTUs whose swing is below this fraction of the largest are left out
+# The SE is tension-only: a slack tendon's q_SE is its free end coasting, and a
+# near-slack one snaps taut for ~10 ms. At the shipped rtol 1e-6 those parts differ from
+# the reference by up to 2% of their swing (the interossei in the tap, the snap peaks of
+# the grasp: 0.048 vs 0.051 N), so q_SE and F_SE are compared on a second solve at the
+# reference's tolerance, where everything agrees (2026-12-16: COM 6.5e-6 mm, q_SE 0.27%
+# and F_SE 0.11% of their swing on the grasp).
+TIGHT = {"solver.rtol": 1e-9, "solver.atol": 1e-12, "solver.max_steps": 400_000}
 
 
-@pytest.mark.slow  # 3-8 min each: the reference
+def _rel_to_swing(ours, ref):
+    """max_t |ours - ref| / max_t |ref - ref(0)| per MTU, over the MTUs that move."""
+    swing = np.abs(ref - ref[0]).max(axis=0)
+    moving = swing >= RESOLVABLE * swing.max()
+    return np.abs(ours - ref).max(axis=0)[moving] / swing[moving]
+
+
+@pytest.mark.slow  # 5-8 min each: the reference
 @pytest.mark.parametrize("case", list(SHORT))
 def test_finger_matches_the_reference(case):
     import reference
 
     path, short = config_path(case), SHORT[case]
-    ours = jax.tree_util.tree_map(np.asarray, jp.simulate(jp.load_config(path, short)))
     ref = reference.simulate(reference.load(path, short), 1e-9, 1e-11, "BDF")
+    ours = jax.tree_util.tree_map(np.asarray, jp.simulate(jp.load_config(path, short)))
     for name in ("real_com", "virtual_com", "real_segment_tip"):
         err_mm = np.abs(getattr(ours, name) - ref[name]).max() * 1e3
         assert err_mm < REF_COM_MM, (name, err_mm)
     np.testing.assert_allclose(ours.real_angle, ref["real_angle"], atol=REF_ANGLE)
-    # F_SE = K_SE max(q_SE, 0) is compared through q_SE: on the grasp's return the
-    # near-slack interossei snap taut for ~10 ms, and the peak of such a snap differs by
-    # ~7% (0.048 vs 0.051 N, 14% of the DI's swing; measured 2026-12-16).
-    for name in ("tendon_length", "virtual_tendon_length", "q_se", "q_pe"):
-        swing = np.abs(ref[name] - ref[name][0]).max(axis=0)
-        moving = swing >= RESOLVABLE * swing.max()
-        rel = np.abs(getattr(ours, name) - ref[name]).max(axis=0)[moving] / swing[moving]
+    for name in ("tendon_length", "virtual_tendon_length", "q_pe"):
+        rel = _rel_to_swing(getattr(ours, name), ref[name])
+        assert rel.max() < REF_EXT_RTOL, (name, rel)
+    tight = jp.simulate(jp.load_config(path, {**short, **TIGHT}))
+    tight = jax.tree_util.tree_map(np.asarray, tight)
+    for name in ("q_se", "f_se"):
+        rel = _rel_to_swing(getattr(tight, name), ref[name])
         assert rel.max() < REF_EXT_RTOL, (name, rel)

@@ -514,6 +514,29 @@ def test_gymnasium_env_pickles():
         assert r1 == r2
 
 
+def test_record_video_writes_an_episode(tmp_path):
+    """Gymnasium's RecordVideo (moviepy, a dev dependency) records a whole 600-step
+    episode of rgb_array frames into one MP4 at the env's render_fps."""
+    from gymnasium.wrappers import RecordVideo
+    from moviepy import VideoFileClip
+
+    env = gym.make("jaxphal/PhalangeTrack-v0", render_mode="rgb_array")
+    folder = tmp_path / "videos"
+    env = RecordVideo(env, str(folder), episode_trigger=lambda e: e == 0, disable_logger=True)
+    env.reset(seed=0)
+    steps, done = 0, False
+    while not done:
+        *_, terminated, truncated, _ = env.step(np.full(4, 0.1, np.float32))
+        steps, done = steps + 1, terminated or truncated
+    env.close()
+    (video,) = folder.glob("*.mp4")
+    with VideoFileClip(str(video)) as clip:
+        fps = env.metadata["render_fps"]
+        assert clip.size == [640, 320] and clip.duration == pytest.approx(
+            (steps + 1) / fps, abs=0.1
+        )
+
+
 ASYNC = """
 import sys
 import gymnasium as gym, numpy as np
