@@ -7,7 +7,7 @@ Sections (``--only``):
   Kvaerno5, next to the test suite's NumPy/SciPy reference (tests/reference.py, source
   checkouts) at the same tolerances;
 - ``finger``: ``simulate``'s table for the index finger's 30 s grasp, with its state
-  size, and the grasp compressed to 1 s next to the SciPy reference (BDF);
+  size, next to the SciPy reference (BDF, Radau);
 - ``grad``: forward- and reverse-mode gradients of the 60 s flexion loss with respect to
   K_P and R_D, as multiples of one forward solve, with compile times (JAX's tracing and
   lowering, and XLA's compile, apart);
@@ -69,14 +69,14 @@ def best_of(fn, repeats: int) -> float:
 
 
 def reference_times(
-    config_path, options, repeats: int, overrides=None, methods=("LSODA", "Radau")
+    config_path, options, repeats: int, methods=("LSODA", "Radau")
 ) -> dict[str, float]:
-    """Best-of-`repeats` wall time [s] of the SciPy reference (each of `methods`) on
-    `config_path` with `overrides`, at the solver tolerances of `options`."""
+    """Best-of-`repeats` wall time [s] of the SciPy reference (each of `methods`) at the
+    solver tolerances of `options`."""
     from ._config import case_path
 
     ref = _reference_module()
-    params = ref.load(case_path(config_path), overrides)
+    params = ref.load(case_path(config_path))
     return {
         method: best_of(
             lambda m=method: ref.simulate(params, rtol=options.rtol, atol=options.atol, method=m),
@@ -147,9 +147,10 @@ def bench_startup(args) -> dict:
     return rows
 
 
-def bench_simulate(args) -> dict:
+def bench_simulate(args, reference=("LSODA", "Radau"), reference_repeats=None) -> dict:
     """Warm solve and compile (not cached) of each solver, with and without the energy
-    ledger, timed in rounds, next to the SciPy reference."""
+    ledger, timed in rounds, next to the SciPy reference (its `reference` methods, best
+    of `reference_repeats`, default half the repeats)."""
     from ._solve import _solve_for
 
     cfg = load_config(args.config)
@@ -172,8 +173,9 @@ def bench_simulate(args) -> dict:
     for label, warm in best_of_each(calls, args.repeats).items():
         rows[label]["warm_s"] = warm
     if not args.skip_reference:
+        repeats = reference_repeats or max(1, args.repeats // 2)
         for method, warm in reference_times(
-            args.config, cfg.options, max(1, args.repeats // 2)
+            args.config, cfg.options, repeats, methods=reference
         ).items():
             rows[f"SciPy reference ({method})"] = {"warm_s": warm}
     base = rows["jaxphal rodas4 (dynamics only)"]["warm_s"]
@@ -414,58 +416,23 @@ def bench_gains(args) -> dict:
     return rows
 
 
-# The finger's grasp compressed to 1 s for the SciPy reference, which takes minutes per
-# simulated second of the finger (docs/performance.md).
-FINGER_SHORT = {
-    "trajectory.t_start": 0.2,
-    "trajectory.rise": 0.3,
-    "trajectory.dwell": 0.1,
-    "trajectory.fall": 0.3,
-    "sim.t_end": 1.0,
-}
-
-
 def bench_finger(args) -> dict:
-    """`simulate`'s table for the index finger's grasp (docs/model.md Sec. 11): three
-    segments, six MTUs with via points; with its state size. Then the grasp compressed
-    to 1 s, Rodas4 next to the SciPy reference (BDF with its Jacobian, ~3 minutes) at
-    the same tolerances."""
+    """`simulate`'s table for the index finger's 30 s grasp (docs/model.md Sec. 11):
+    three segments, six MTUs with via points; with its state size, next to the SciPy
+    reference with an implicit method and its Jacobian (BDF, Radau: ~1 and ~2 minutes;
+    LSODA's finite-difference Jacobian makes it far slower on 159 states), run once."""
     import argparse
 
     from jax.flatten_util import ravel_pytree
 
     from ._dynamics import initial_state
-    from ._solve import _solve_for
 
     cfg = load_config("finger")
     size = int(ravel_pytree(initial_state(cfg.params, energy=False))[0].size)
     print(f"\n== finger: {cfg.params.n_segment} segments, {cfg.params.n_mtu} MTUs, {size} states")
-    finger = {**vars(args), "config": "finger", "skip_reference": True}
-    rows = {"grasp": bench_simulate(argparse.Namespace(**finger)), "state_size": size}
-    if args.skip_reference:
-        return rows
-    short = load_config("finger", FINGER_SHORT)
-    compiled = _solve_for(short.options).lower(short.params).compile()
-    steps = int(compiled(short.params).stats.num_steps)
-    times = {"jaxphal rodas4": best_of(lambda: compiled(short.params), args.repeats)}
-    times |= {
-        f"SciPy reference ({method})": t
-        for method, t in reference_times(
-            "finger", short.options, 1, FINGER_SHORT, ("BDF", "Radau")
-        ).items()
-    }
-    print(
-        f"\n== finger: the grasp in {short.options.t_end:g} s, rtol = {short.options.rtol:g}, "
-        f"atol = {short.options.atol:g} (jaxphal {steps} steps, best of {args.repeats}; "
-        "the reference once)"
-    )
-    print(f"{'':38s} {'warm [s]':>10s} {'x rodas4':>9s}")
-    base = times["jaxphal rodas4"]
-    for label, t in times.items():
-        print(f"{label:38s} {t:10.3f} {t / base:8.0f}x")
-    rows["short_grasp"] = {
-        label: {"warm_s": t, "ratio_vs_jaxphal": t / base} for label, t in times.items()
-    }
+    finger = argparse.Namespace(**{**vars(args), "config": "finger"})
+    rows = bench_simulate(finger, reference=("BDF", "Radau"), reference_repeats=1)
+    rows["state_size"] = size
     return rows
 
 
