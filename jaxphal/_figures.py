@@ -591,20 +591,22 @@ def loss_curve(losses, path: Path, label: str) -> None:
 
 
 def tip_paths(before, after, path: Path, kind: str) -> None:
-    """Desired tip path against the real tip before and after tuning (plane of motion)."""
+    """The desired tip path (joint paths: the virtual tip's) against the real tip before
+    and after tuning (plane of motion)."""
     (i, j), view = _PLANES.get(kind, ((0, 2), "distal"))
+    want = "desired path" if before.desired_tip is not None else "virtual tip path"
     fig, ax = _figure((6, 5), 1)
-    ax.plot(*(before.desired_tip[:, [i, j]] * MM).T, ":", color="k", label="desired path")
+    ax.plot(*(_target(before)[:, [i, j]] * MM).T, ":", color="k", label=want)
     ax.plot(*(before.real_tip[:, [i, j]] * MM).T, "-", label="real tip, nominal")
     ax.plot(*(after.real_tip[:, [i, j]] * MM).T, "-", label="real tip, optimised")
-    if np.abs(after.command_tip - after.desired_tip).max() > 0:
+    if after.desired_tip is not None and np.abs(after.command_tip - after.desired_tip).max() > 0:
         ax.plot(*(after.command_tip[:, [i, j]] * MM).T, "--", lw=1, label="optimised command")
-    rms = lambda tr: np.sqrt(np.mean(np.sum((tr.real_tip - tr.desired_tip) ** 2, 1))) * MM  # noqa: E731
+    rms = lambda tr: np.sqrt(np.mean(np.sum((tr.real_tip - _target(tr)) ** 2, 1))) * MM  # noqa: E731
     ax.set(
         xlabel=f"{'XYZ'[i]}0 [mm]",
         ylabel=f"{'XYZ'[j]}0 [mm]",
         aspect="equal",
-        title=f"Tip vs desired path ({view} view): RMS {rms(before):.3g} -> {rms(after):.3g} mm",
+        title=f"Tip vs {want} ({view} view): RMS {rms(before):.3g} -> {rms(after):.3g} mm",
     )
     ax.legend(fontsize=8)
     ax.grid(alpha=0.3)

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 
+from ._config import ConfigError
 from ._solve import Trajectory
 
 MM = 1e3  # m -> mm
@@ -43,10 +44,19 @@ def angle_max_deg(traj: Trajectory):
     return jnp.max(jnp.abs(_angle_error_deg(traj)))
 
 
+def _tip_error_mm(traj: Trajectory):
+    """r_tip,real - r_tip,desired [mm]; joint paths have no desired tip."""
+    if traj.desired_tip is None:
+        raise ConfigError(
+            "tip_mse_mm2, tip_max_mm: need a tip path (trajectory.kind flexion, adduction or "
+            "circumduction); joint paths have none: use tracking_mse_mm2"
+        )
+    return (traj.real_tip - traj.desired_tip) * MM
+
+
 def tip_mse_mm2(traj: Trajectory):
     """mean_t |r_tip,real - r_tip,desired|^2 [mm^2]: the real tip against the commanded path."""
-    d = (traj.real_tip - traj.desired_tip) * MM
-    return jnp.mean(jnp.sum(d**2, axis=-1))
+    return jnp.mean(jnp.sum(_tip_error_mm(traj) ** 2, axis=-1))
 
 
 def tip_rms_mm(traj: Trajectory):
@@ -55,7 +65,7 @@ def tip_rms_mm(traj: Trajectory):
 
 def tip_max_mm(traj: Trajectory):
     """max_t |r_tip,real - r_tip,desired| [mm]."""
-    return jnp.max(jnp.linalg.norm(traj.real_tip - traj.desired_tip, axis=-1)) * MM
+    return jnp.max(jnp.linalg.norm(_tip_error_mm(traj), axis=-1))
 
 
 def effort(traj: Trajectory):

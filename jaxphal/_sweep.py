@@ -86,10 +86,15 @@ def members(grid: Mapping[str, np.ndarray], zipped: bool = False) -> dict[str, n
 # ------------------------------------------------------------------ the batched kernel
 def member_metrics(traj) -> dict:
     """Scalar metrics of one member (see README: sweep columns)."""
+    path_error = (
+        {"tip_max_mm": _metrics.tip_max_mm(traj)}
+        if traj.desired_tip is not None
+        else {"angle_max_deg": _metrics.angle_max_deg(traj)}  # joint paths
+    )
     out = {
         "tracking_mse_mm2": _metrics.tracking_mse_mm2(traj),
         "tracking_rms_mm": _metrics.tracking_rms_mm(traj),
-        "tip_max_mm": _metrics.tip_max_mm(traj),
+        **path_error,
         "effort": _metrics.effort(traj),
         "steps": traj.stats.num_steps,
         "result": traj.stats.result._value,
@@ -404,7 +409,8 @@ def _table(grid, values, metrics: dict, done: np.ndarray) -> dict[str, np.ndarra
     status `not_run`."""
     table = {p: values[p] for p in grid}
     n_mtu = sum(name.startswith("f_se_peak_") for name in metrics)
-    order = ["tracking_mse_mm2", "tracking_rms_mm", "tip_max_mm", "effort", "steps"]
+    order = ["tracking_mse_mm2", "tracking_rms_mm", "tip_max_mm", "angle_max_deg", "effort"]
+    order += ["steps"]
     order += [f"f_se_{k}_{i}" for k in ("peak", "min") for i in range(1, n_mtu + 1)]
     for name in order:
         if name in metrics:

@@ -14,7 +14,7 @@ import pytest
 from scipy.optimize import root
 
 import jaxphal as jp
-from conftest import FIGURE_FILES, config_path
+from conftest import FIGURE_FILES, config_path, one_line_error
 from jaxphal import _metrics as m
 from jaxphal._cli import main
 from jaxphal._config import ConfigError
@@ -71,6 +71,22 @@ def test_simulate_finger_writes_its_outputs_and_figures(tmp_path, capsys):
     assert summary["angle_max_deg"] < ANGLE_DEG and "tip_rms_mm" not in summary
     figures = {p.name for p in (out / "figures").iterdir()}
     assert figures == set(FIGURE_FILES)
+
+
+def test_sweep_on_the_finger_reports_joint_angle_errors():
+    """A sweep over a chain with joint paths: no desired tip, so the joint-angle error
+    takes the tip error's column."""
+    cfg = jp.load_config(FINGER, {"sim.t_end": 0.2, "sim.save_dt": 0.05})
+    table = jp.sweep(cfg, {"controller.kp": np.array([5e3, 8e3])}).table
+    assert "tip_max_mm" not in table and np.isfinite(table["angle_max_deg"]).all()
+    assert list(table["status"]) == ["ok", "ok"]
+
+
+def test_tip_loss_on_joint_paths_is_refused_in_one_line(capsys, tmp_path):
+    argv = ["tune", "finger", "--wrt", "controller.kp", "--loss", "tip_mse_mm2", "--steps", "1"]
+    argv += ["--out", str(tmp_path), "-q"]
+    assert main([*argv, "--set", "sim.t_end=0.1"]) == 2
+    one_line_error(capsys.readouterr().err, "tip_mse_mm2, tip_max_mm: need a tip path")
 
 
 def test_finger_rotations_stay_orthonormal():
