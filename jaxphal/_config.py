@@ -835,7 +835,7 @@ def _parse(params: Params, name: str):
     """(getter of the whole leaf, index) for 'section.key' or 'section.key[i,...]'."""
     m = _INDEXED.match(name)
     if not m:
-        raise ConfigError(f"{name}: expected section.key or section.key[i]")
+        raise ConfigError(f"{name}: expected section.key, section.key[i] or section.key[i,j,...]")
     get = _getter(m["path"])
     idx = tuple(int(i) for i in m["idx"].split(",")) if m["idx"] else ()
     if idx:
@@ -854,7 +854,7 @@ def _spec(name: str) -> Spec:
     """The `Spec` of a traced path; an indexed one ('joint.kr[0]') gets its leaf's."""
     m = _INDEXED.match(name)
     if not m:
-        raise ConfigError(f"{name}: expected section.key or section.key[i]")
+        raise ConfigError(f"{name}: expected section.key, section.key[i] or section.key[i,j,...]")
     _getter(m["path"])  # a ConfigError unless it is a traced parameter
     section, key = m["path"].split(".")
     return SCHEMA[section][key]

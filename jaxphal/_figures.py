@@ -631,20 +631,19 @@ def sensitivity_bars(rows, metrics, path: Path, values, top: int = 12) -> None:
     _save(fig, path, tight=True)
 
 
-SWEEP_METRICS = ("tracking_rms_mm", "tip_max_mm", "effort", "steps")
-
-
 def sweep_figures(table, paths, out: Path, factorial: bool) -> list[str]:
     """Line plots of the metrics against one swept parameter, or heat maps over a
     two-parameter factorial grid (failed members blank, marked x). Returns file names."""
     from matplotlib.ticker import NullFormatter
 
+    path_error = "tip_max_mm" if "tip_max_mm" in table else "angle_max_deg"  # joint paths
+    metrics = ("tracking_rms_mm", path_error, "effort", "steps")
     ok = table["status"] == "ok"
     if len(paths) == 1 or (len(paths) == 2 and not factorial):
         x = table[paths[0]]
         order = np.argsort(x)
-        fig, axes = _figure((6, 2.2 * len(SWEEP_METRICS)), len(SWEEP_METRICS), sharex=True)
-        for ax, name in zip(axes, SWEEP_METRICS):
+        fig, axes = _figure((6, 2.2 * len(metrics)), len(metrics), sharex=True)
+        for ax, name in zip(axes, metrics):
             y = np.where(ok, table[name], np.nan)[order]
             ax.plot(x[order], y, "o-", ms=3)
             ax.plot(x[order][~ok[order]], np.zeros((~ok).sum()), "rx", label="failed")
@@ -661,7 +660,7 @@ def sweep_figures(table, paths, out: Path, factorial: bool) -> list[str]:
     ix = np.searchsorted(xs, table[paths[0]])
     iy = np.searchsorted(ys, table[paths[1]])
     fig, axes = _figure((10, 8), 2, 2)
-    for ax, name in zip(axes.ravel(), SWEEP_METRICS):
+    for ax, name in zip(axes.ravel(), metrics):
         grid = np.full((ys.size, xs.size), np.nan)
         grid[iy[ok], ix[ok]] = table[name][ok]
         mesh = ax.pcolormesh(

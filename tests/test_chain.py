@@ -18,6 +18,7 @@ from conftest import FIGURE_FILES, config_path, one_line_error
 from jaxphal import _metrics as m
 from jaxphal._cli import main
 from jaxphal._config import ConfigError
+from jaxphal._figures import sweep_figures
 
 FINGER = config_path("finger")
 ENERGY_RTOL = 1e-5  # energy balance closure, relative to the work put in
@@ -73,13 +74,16 @@ def test_simulate_finger_writes_its_outputs_and_figures(tmp_path, capsys):
     assert figures == set(FIGURE_FILES)
 
 
-def test_sweep_on_the_finger_reports_joint_angle_errors():
-    """A sweep over a chain with joint paths: no desired tip, so the joint-angle error
-    takes the tip error's column."""
+def test_sweep_on_the_finger_reports_joint_angle_errors(tmp_path):
+    """A sweep over a gain and a moment arm (a via point's coordinate) of a chain with
+    joint paths: no desired tip, so the joint-angle error takes the tip error's column
+    and heat map."""
     cfg = jp.load_config(FINGER, {"sim.t_end": 0.2, "sim.save_dt": 0.05})
-    table = jp.sweep(cfg, {"controller.kp": np.array([5e3, 8e3])}).table
+    grid = {"controller.kp": np.array([5e3, 8e3]), "mtu.via[0,0,0]": np.array([-0.007])}
+    table = jp.sweep(cfg, grid).table
     assert "tip_max_mm" not in table and np.isfinite(table["angle_max_deg"]).all()
     assert list(table["status"]) == ["ok", "ok"]
+    assert sweep_figures(table, list(grid), tmp_path, factorial=True) == ["sweep_heatmap.png"]
 
 
 def test_tip_loss_on_joint_paths_is_refused_in_one_line(capsys, tmp_path):
