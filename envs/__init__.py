@@ -1,9 +1,10 @@
 """Learning environments: an agent replaces the paper's virtual CNS.
 
-`import jaxphal` registers the Gymnasium ids ``jaxphal/PhalangeTrack-v0`` and
-``jaxphal/PhalangeReach-v0`` (``gymnasium.make`` and, with
+`import jaxphal` registers the Gymnasium ids ``jaxphal/<task>-v0`` for the tasks
+PhalangeTrack, PhalangeReach (the paper's phalange) and FingerPose, FingerReach,
+FingerTrack (the three-segment finger) (``gymnasium.make`` and, with
 ``vectorization_mode="vector_entry_point"``, ``gymnasium.make_vec``). The JAX-native
-envs are `PhalangeTrack` and `PhalangeReach` (gymnax API).
+envs are the classes of the same names (gymnax API).
 """
 
 if __name__ != "jaxphal.envs":  # the checkout's envs/ is installed as jaxphal.envs
@@ -13,7 +14,6 @@ if __name__ != "jaxphal.envs":  # the checkout's envs/ is installed as jaxphal.e
 import jaxphal
 
 from ._env import (
-    ENVS,
     OBS_SIZE,
     REASONS,
     EnvParams,
@@ -23,7 +23,8 @@ from ._env import (
     PhalangeTrack,
     settle,
 )
-from ._gym import PhalangeGymEnv, PhalangeVectorEnv, activation, reset_key
+from ._finger import FingerEnv, FingerPose, FingerReach, FingerTrack
+from ._gym import ENVS, PhalangeGymEnv, PhalangeVectorEnv, activation, reset_key
 from ._gymnax import as_gymnax
 from ._tasks import KIND_NAMES, Task
 
@@ -37,6 +38,10 @@ __all__ = [
     "REASONS",
     "EnvParams",
     "EnvState",
+    "FingerEnv",
+    "FingerPose",
+    "FingerReach",
+    "FingerTrack",
     "PhalangeEnv",
     "PhalangeGymEnv",
     "PhalangeReach",

@@ -41,20 +41,20 @@ PREVIEW = (0.05, 0.1, 0.2)  # look-ahead of the desired tip in the observation [
 
 
 def obs_layout(n_mtu: int) -> dict[str, slice]:
-    """Where each block of the observation lies, for `n_mtu` MTUs (`PhalangeEnv.observe`)."""
+    """Where each block of a phalange env's observation lies, for `n_mtu` MTUs
+    (`PhalangeEnv.observe`)."""
     sizes = dict(rot=6, omega=3, tip=3, tip_vel=3, length=n_mtu, length_rate=n_mtu)
     sizes.update(force=n_mtu, desired=3, desired_vel=3, preview=3 * len(PREVIEW))
     sizes.update(last_action=n_mtu, phase=1)
+    return _slices(sizes)
+
+
+def _slices(sizes: dict[str, int]) -> dict[str, slice]:
     ends = dict(zip(sizes, itertools.accumulate(sizes.values())))
     return {k: slice(ends[k] - sizes[k], ends[k]) for k in sizes}
 
 
-def _obs_size(n_mtu: int) -> int:
-    """Observation length for `n_mtu` MTUs (per MTU: length, rate, force, last action)."""
-    return obs_layout(n_mtu)["phase"].stop
-
-
-OBS_SIZE = _obs_size(4)  # the shipped physics configs' (4 MTUs)
+OBS_SIZE = obs_layout(4)["phase"].stop  # the phalange envs' (4 MTUs)
 OBS_LIMIT = 100.0
 # Observation scales: every entry is O(1) in normal operation.
 _POS, _VEL, _OMEGA, _LEN, _LEN_RATE = 0.01, 0.05, 2.0, 0.005, 0.02  # m, m/s, rad/s, m, m/s
@@ -64,16 +64,18 @@ class EnvParams(eqx.Module):
     """Everything an episode depends on; every leaf is a traced array.
 
     physics: jaxphal model parameters (the `path`, `controller` and `drive` sections are
-      used only by the PD CNS baseline); plant0: the settled pre-tension equilibrium
-      every episode starts from (see `settle`); dt: control interval [s]; horizon:
-      episode length [s]; f_max: activation force at a = 1 [N]; w_effort: effort weight
-      [mm of tip error per unit of sum a_i^2]; error_cap: the most tip error a step is
-      charged [mm], and with the most effort what a terminated episode is charged per
-      second left (`termination_rate`); limits: divergence thresholds.
+      used only by the PD CNS baseline); plant0: the equilibrium every episode starts
+      from and a0 the activations that hold it (`PhalangeEnv.start`); dt: control
+      interval [s]; horizon: episode length [s]; f_max: activation force at a = 1 [N];
+      w_effort: effort weight [error unit per unit of sum a_i^2]; error_cap: the most
+      error a step is charged (the task's unit: mm of tip error, deg of posture
+      error), and with the most effort what a terminated episode is charged per second
+      left (`termination_rate`); limits: divergence thresholds.
     """
 
     physics: Params
     plant0: phys.Plant
+    a0: Float[Array, " n"]
     dt: Float[Array, ""]
     horizon: Float[Array, ""]
     f_max: Float[Array, ""]
@@ -82,7 +84,7 @@ class EnvParams(eqx.Module):
     max_force: Float[Array, ""]  # [N] SE force above which the state has diverged
     max_slack: Float[Array, ""]  # [m] SE slack beyond which the free end has flown off
     length_range: Float[Array, 2]  # tendon length / upright length must stay inside
-    max_joint: Float[Array, ""]  # [m] displacement of the base O11 from the origin
+    max_joint: Float[Array, ""]  # [m] joint gap (a base O11 from its parent's tip)
     ranges: tasks.TrackRanges | tasks.ReachRanges
 
 
@@ -95,6 +97,18 @@ class EnvState(eqx.Module):
     rest_length: Float[Array, " n"]  # tendon lengths at the start [m]
 
 
+# EnvParams defaults (SI units; error_cap in mm of tip error).
+_DEFAULTS = dict(
+    dt=0.01,
+    horizon=6.0,
+    f_max=0.05,
+    w_effort=1.0,
+    error_cap=80.0,
+    max_force=1.0,
+    max_slack=0.005,
+    length_range=(0.5, 1.6),
+    max_joint=0.001,
+)
 # EnvParams scalars that must be positive (the rest: w_effort >= 0, length_range).
 _POSITIVE = ("dt", "horizon", "f_max", "error_cap", "max_force", "max_slack", "max_joint")
 
@@ -128,15 +142,19 @@ def _default_physics(config: str) -> Params:
     return jaxphal.load_config(config).params
 
 
-def settle(physics: Params, f_pt, dt=0.01, seconds: float = 10.0, n_sub: int = 2) -> phys.Plant:
-    """The pre-tension equilibrium: from rest with F_CF = F_PT on every MTU for
-    `seconds` (docs/model.md Sec. 8: the PE elements settle in ~6 s), with the env's own
-    integrator so it is a fixed point of the discrete dynamics. Run once per physics
-    (the default params cache it), never per reset; compiled once per `dt`, `seconds`
-    and `n_sub` through jaxphal's cache of compiled programs."""
+def settle(
+    physics: Params, f_cf, dt=0.01, seconds: float = 10.0, n_sub: int = 2, y0=None
+) -> phys.Plant:
+    """The equilibrium of the activation forces `f_cf` [N] (scalar or per MTU) held:
+    from `y0` (default: rest) for `seconds` (docs/model.md Sec. 8: the PE elements
+    settle in ~6 s), with the env's own integrator so it is a fixed point of the
+    discrete dynamics. Run once per physics (the default params cache it), never per
+    reset; compiled once per `dt`, `seconds` and `n_sub` through jaxphal's cache of
+    compiled programs."""
     static = (float(dt), float(seconds), int(n_sub))
     fn = _settle_fn(*static)
-    args = (physics, jnp.asarray(f_pt, jnp.float64))
+    y0 = phys.rest(physics) if y0 is None else y0
+    args = (physics, jnp.broadcast_to(jnp.asarray(f_cf, jnp.float64), (physics.n_mtu,)), y0)
     if any(isinstance(x, jax.core.Tracer) for x in jax.tree_util.tree_leaves(args)):
         return fn(*args)
     return compiled("env_settle", fn, args, static=static)(*args)
@@ -144,14 +162,47 @@ def settle(physics: Params, f_pt, dt=0.01, seconds: float = 10.0, n_sub: int = 2
 
 @functools.cache
 def _settle_fn(dt: float, seconds: float, n_sub: int):
-    def run(physics, f_pt):
-        f = jnp.full(physics.n_mtu, f_pt)
-
+    def run(physics, f, y0):
         def body(y, _):
             return phys.advance(y, f, physics, dt, n_sub), None
 
-        y, _ = jax.lax.scan(body, phys.rest(physics), None, length=int(round(seconds / dt)))
-        return y
+        return jax.lax.scan(body, y0, None, length=int(round(seconds / dt)))[0]
+
+    return jax.jit(run)
+
+
+def hold(
+    physics: Params, kp=1000.0, rd=5.0, dt=0.001, seconds: float = 10.0
+) -> tuple[phys.Plant, Array]:
+    """The rest posture held by MTCs: from rest, F_CF = max(0, K_P (L - L_0) + R_D L' +
+    F_PT) per MTU (eq. 17 with the virtual chain at rest, its tendon lengths L_0) at a
+    zero-order hold of `dt` [s], for `seconds`. Returns the plant and the F_CF [N] it
+    ends on, which hold it (for a chain, where equal pre-tensions do not balance the
+    joints). The default gains K_P [N/m], R_D [N s/m] settle the finger to rest
+    (angular speeds ~1e-9 rad/s after 10 s; the paper's K_P = 6.7e3 keeps a small limit
+    cycle at this hold). Compiled once per `dt` and `seconds` through jaxphal's cache."""
+    static = (float(dt), float(seconds))
+    fn = _hold_fn(*static)
+    args = (physics, jnp.asarray(kp, jnp.float64), jnp.asarray(rd, jnp.float64))
+    if any(isinstance(x, jax.core.Tracer) for x in jax.tree_util.tree_leaves(args)):
+        return fn(*args)
+    return compiled("env_hold", fn, args, static=static)(*args)
+
+
+@functools.cache
+def _hold_fn(dt: float, seconds: float):
+    def run(physics, kp, rd):
+        y0 = phys.rest(physics)
+        rest_length = phys.readout(y0, physics).length
+        pretension = physics.controller.pretension
+
+        def body(y, _):
+            r = phys.readout(y, physics)
+            f = jnp.maximum(kp * (r.length - rest_length) + rd * r.length_rate + pretension, 0.0)
+            return phys.advance(y, f, physics, dt, 1), f
+
+        y, f = jax.lax.scan(body, y0, None, length=int(round(seconds / dt)))
+        return y, f[-1]
 
     return jax.jit(run)
 
@@ -161,14 +212,16 @@ class PhalangeEnv:
     """Base class: the plant, observation, reward and termination shared by the tasks.
 
     Static settings (changing them recompiles): `n_sub`, ROS2 substeps per control
-    interval (`jaxphal.plant.advance`).
+    interval, and `n_jac`, Jacobians formed per interval (`jaxphal.plant.advance`).
     """
 
     n_sub: int = 2
+    n_jac: int = 1
     config: str = "circumduction"  # physics (a shipped case): joint free about X0 and Z0
 
     name = "PhalangeEnv"
-    default_horizon = 6.0
+    defaults = {}  # the task's EnvParams defaults, where they differ from _DEFAULTS
+    kinds = ()  # the motion kinds `params_for` can pick (a class attribute)
 
     # ------------------------------------------------------------------ params
     def default_ranges(self):
@@ -185,18 +238,7 @@ class PhalangeEnv:
         """EnvParams for `physics` (default: the shipped case `config`), settled once."""
         physics = _default_physics(self.config) if physics is None else physics
         f = lambda x: jnp.asarray(x, dtype=jnp.float64)  # noqa: E731
-        values = dict(
-            dt=0.01,
-            horizon=self.default_horizon,
-            f_max=0.05,
-            w_effort=1.0,
-            error_cap=80.0,
-            max_force=1.0,
-            max_slack=0.005,
-            length_range=(0.5, 1.6),
-            max_joint=0.001,
-            ranges=self.default_ranges(),
-        )
+        values = dict(_DEFAULTS, **self.defaults, ranges=self.default_ranges())
         unknown = set(overrides) - set(values)
         if unknown:
             raise TypeError(f"make_params: unknown parameter {sorted(unknown)[0]!r}")
@@ -208,12 +250,27 @@ class PhalangeEnv:
         values.update(overrides)
         _check_env_values(values)
         ranges = values.pop("ranges")
-        plant0 = settle(
-            physics, physics.controller.pretension, dt=float(values["dt"]), n_sub=self.n_sub
-        )
+        plant0, f0 = self.start(physics, float(values["dt"]))
         return EnvParams(
-            physics=physics, plant0=plant0, ranges=ranges, **{k: f(v) for k, v in values.items()}
+            physics=physics,
+            plant0=plant0,
+            a0=f0 / f(values["f_max"]),
+            ranges=ranges,
+            **{k: f(v) for k, v in values.items()},
         )
+
+    def start(self, physics: Params, dt: float) -> tuple[phys.Plant, Float[Array, " n"]]:
+        """The start equilibrium and the activation forces F_CF [N] that hold it: the
+        pre-tension F_PT on every MTU (`settle`), which holds the phalange upright."""
+        f_pt = physics.controller.pretension
+        return settle(physics, f_pt, dt=dt, n_sub=self.n_sub), jnp.full(physics.n_mtu, f_pt)
+
+    def params_for(self, kind: str, physics: Params | None = None, **overrides) -> EnvParams:
+        """Default params with one motion kind only (one of `kinds`)."""
+        if kind not in self.kinds:
+            raise ValueError(f"kind: expected one of {self.kinds}, got {kind!r}")
+        probs = [1.0 if k == kind else 0.0 for k in self.kinds]
+        return self.make_params(physics, ranges=self.default_ranges(probs), **overrides)
 
     # ------------------------------------------------------------------ spaces
     @property
@@ -221,9 +278,13 @@ class PhalangeEnv:
         """One activation per MTU of the env's physics (`config`)."""
         return _default_physics(self.config).n_mtu
 
+    def obs_layout(self) -> dict[str, slice]:
+        """Where each block of the observation lies (see `observe`)."""
+        return obs_layout(self.num_actions)
+
     @property
     def obs_size(self) -> int:
-        return _obs_size(self.num_actions)
+        return self.obs_layout()["phase"].stop
 
     def termination_rate(self, params: EnvParams) -> Float[Array, ""]:
         """The most a step can cost per second [mm]: the error cap plus the effort weight
@@ -242,16 +303,7 @@ class PhalangeEnv:
         task = self.sample_task(key, params.ranges)
         plant = params.plant0
         r = phys.readout(plant, params.physics)
-        n = params.physics.n_mtu
-        f_pt = params.physics.controller.pretension
-        state = EnvState(
-            plant,
-            task,
-            jnp.zeros(()),
-            jnp.zeros((), jnp.int32),
-            jnp.full(n, f_pt) / params.f_max,
-            r.length,
-        )
+        state = EnvState(plant, task, jnp.zeros(()), jnp.zeros((), jnp.int32), params.a0, r.length)
         return self.observe(state, params), state
 
     def step(self, key: PRNGKeyArray, state: EnvState, action, params: EnvParams):
@@ -271,7 +323,9 @@ class PhalangeEnv:
         """Advance one control interval with a = clip(action, 0, 1) held constant."""
         del key  # the dynamics are deterministic
         a = jnp.clip(jnp.asarray(action, jnp.float64), 0.0, 1.0)
-        plant = phys.advance(state.plant, params.f_max * a, params.physics, params.dt, self.n_sub)
+        plant = phys.advance(
+            state.plant, params.f_max * a, params.physics, params.dt, self.n_sub, self.n_jac
+        )
         # (A non-finite action gives a non-finite plant: terminated, "non_finite".)
         # Time is the step count times dt (no drift from summing dt), and an episode is
         # truncated after exactly n_steps = round(horizon / dt) steps at any dt.
@@ -282,7 +336,7 @@ class PhalangeEnv:
         reason = self.divergence(new, params)
         terminated = reason > 0
         truncated = (steps >= self.num_steps(params)) & ~terminated
-        error_mm = self.tip_error(new, params) * 1e3
+        error, errors = self.error(new, params)
         # A diverged plant is kept as it was, so nothing non-finite leaks out.
         new = jax.tree_util.tree_map(
             lambda a, b: jnp.where(terminated, a, b),
@@ -294,11 +348,11 @@ class PhalangeEnv:
         # step is charged that rate for itself and for the rest of the horizon, so ending
         # an episode never scores better than the worst continuation.
         rate = self.termination_rate(params)
-        step_cost = jnp.minimum(error_mm, params.error_cap) + params.w_effort * effort
+        step_cost = jnp.minimum(error, params.error_cap) + params.w_effort * effort
         left = jnp.maximum(self.num_steps(params) - steps, 0).astype(params.dt.dtype)
         reward = -params.dt * jnp.where(terminated, rate * (1.0 + left), step_cost)
         info = {
-            "tip_error_mm": jnp.where(terminated, jnp.nan, error_mm),
+            **{k: jnp.where(terminated, jnp.nan, v) for k, v in errors.items()},
             "effort": effort,
             "termination_reason": reason,
             "t": t,
@@ -306,11 +360,16 @@ class PhalangeEnv:
         return self.observe(new, params), new, reward, terminated, truncated, info
 
     # ------------------------------------------------------------------ pieces
-    def tip_error(self, state: EnvState, params: EnvParams):
-        """|tip - desired tip| [m]."""
+    def error(self, state: EnvState, params: EnvParams) -> tuple[Float[Array, ""], dict]:
+        """The error a step is charged (in the unit of `error_cap`) and the errors
+        `info` reports: here |tip - desired tip| [mm], info["tip_error_mm"]."""
         tip = phys.readout(state.plant, params.physics).tip
-        want, _ = tasks.desired(state.task, state.t, params.physics.phalange.length)
-        return jnp.sqrt(jnp.sum((tip - want) ** 2))
+        error = jnp.sqrt(jnp.sum((tip - self.desired_tip(state.task, state.t, params)) ** 2))
+        return error * 1e3, {"tip_error_mm": error * 1e3}
+
+    def desired_tip(self, task, t, params: EnvParams) -> Float[Array, 3]:
+        """Where the reward wants the (last segment's) tip at time t [s] [m], {0}."""
+        return tasks.desired(task, t, params.physics.phalange.length)[0]
 
     def divergence(self, state: EnvState, params: EnvParams) -> Int[Array, ""]:
         """Index into `REASONS` of the first divergence test the state fails (0: none)."""
@@ -327,7 +386,7 @@ class PhalangeEnv:
                 jnp.any(r.f_se > params.max_force),
                 jnp.any(safe.mtu.q_se < -params.max_slack),
                 jnp.any((ratio < params.length_range[0]) | (ratio > params.length_range[1])),
-                jnp.sqrt(jnp.sum(r.base**2)) > params.max_joint,
+                jnp.max(jnp.sqrt(jnp.sum(r.gap**2, axis=-1))) > params.max_joint,
             ]
         )
         return jnp.where(jnp.any(tests), jnp.argmax(tests) + 1, 0).astype(jnp.int32)
@@ -344,12 +403,19 @@ class PhalangeEnv:
 
         Clipped to +-OBS_LIMIT (reached only in violent transients).
         """
-        ph = params.physics.phalange
         r = phys.readout(state.plant, params.physics)
-        up = ph.rest_bases()[-1] + ph.tip[-1]  # the tip at rest
-        want, want_vel = tasks.desired(state.task, state.t, ph.length)
-        preview = [tasks.desired(state.task, state.t + d, ph.length)[0] for d in PREVIEW]
         parts = [
+            *self._sensors(r, state, params),
+            *self._goal(state, params),
+            state.last_action,
+            (state.t / params.horizon)[None],
+        ]
+        return jnp.clip(jnp.concatenate(parts), -OBS_LIMIT, OBS_LIMIT)
+
+    def _sensors(self, r: phys.Readout, state: EnvState, params: EnvParams) -> list:
+        """The observation's plant blocks, rot to force (see `observe`)."""
+        up = _rest_tip(params)
+        return [
             r.rot[..., :, 0].ravel(),
             r.rot[..., :, 1].ravel(),
             r.omega.ravel() / _OMEGA,
@@ -358,13 +424,20 @@ class PhalangeEnv:
             (r.length - state.rest_length) / _LEN,
             r.length_rate / _LEN_RATE,
             r.f_se / params.f_max,
-            (want - up) / _POS,
-            want_vel / _VEL,
-            *[(p - up) / _POS for p in preview],
-            state.last_action,
-            (state.t / params.horizon)[None],
         ]
-        return jnp.clip(jnp.concatenate(parts), -OBS_LIMIT, OBS_LIMIT)
+
+    def _goal(self, state: EnvState, params: EnvParams) -> list:
+        """The observation's task blocks: the desired tip, its velocity and preview."""
+        ph, up = params.physics.phalange, _rest_tip(params)
+        want, want_vel = tasks.desired(state.task, state.t, ph.length)
+        preview = [self.desired_tip(state.task, state.t + d, params) for d in PREVIEW]
+        return [(want - up) / _POS, want_vel / _VEL, *[(p - up) / _POS for p in preview]]
+
+
+def _rest_tip(params: EnvParams) -> Float[Array, 3]:
+    """The last segment's tip at rest [m], {0}."""
+    ph = params.physics.phalange
+    return ph.rest_bases()[-1] + ph.tip[-1]
 
 
 @functools.cache
@@ -379,30 +452,20 @@ class PhalangeTrack(PhalangeEnv):
     episodes (time-compressed; `paper_params` gives the paper's 60 s / 70 s timing)."""
 
     name = "PhalangeTrack"
-    default_horizon = 6.0
+    kinds = tasks.KIND_NAMES[:3]
 
     def default_ranges(self, kinds=(1.0, 1.0, 1.0)) -> tasks.TrackRanges:
         f = lambda *x: jnp.asarray(x, dtype=jnp.float64)  # noqa: E731
         return tasks.TrackRanges(
             kind_probs=f(*kinds),
             amplitude=f(math.radians(15), math.radians(30)),
-            t_start=f(0.3, 1.0),
-            rise=f(0.8, 1.5),
-            dwell=f(0.5, 1.5),
-            fall=f(0.8, 1.5),
+            **{k: f(*v) for k, v in tasks.TIMING.items()},
             radius=f(0.006, 0.010),
             rpm=f(12.0, 20.0),
         )
 
     def sample_task(self, key, ranges):
         return tasks.sample_track(key, ranges)
-
-    def params_for(self, kind: str, physics: Params | None = None, **overrides) -> EnvParams:
-        """Default params with one motion kind only ('flexion', 'adduction', 'circumduction')."""
-        probs = [1.0 if k == kind else 0.0 for k in tasks.KIND_NAMES[:3]]
-        if sum(probs) != 1.0:
-            raise ValueError(f"kind: expected one of {tasks.KIND_NAMES[:3]}, got {kind!r}")
-        return self.make_params(physics, ranges=self.default_ranges(probs), **overrides)
 
     def paper_params(self, kind: str, physics: Params | None = None, **overrides) -> EnvParams:
         """The paper's timing (Sec. 4): motion from 10 s, rise 10 s, dwell 20 s, fall
@@ -434,7 +497,7 @@ class PhalangeReach(PhalangeEnv):
     from upright, any azimuth); 4 s episodes, the target shown from t = 0."""
 
     name = "PhalangeReach"
-    default_horizon = 4.0
+    defaults = dict(horizon=4.0)
 
     def default_ranges(self) -> tasks.ReachRanges:
         f = lambda *x: jnp.asarray(x, dtype=jnp.float64)  # noqa: E731
@@ -446,4 +509,4 @@ class PhalangeReach(PhalangeEnv):
         return tasks.sample_reach(key, ranges)
 
 
-ENVS = {"PhalangeTrack": PhalangeTrack, "PhalangeReach": PhalangeReach}
+PHALANGE_ENVS = {"PhalangeTrack": PhalangeTrack, "PhalangeReach": PhalangeReach}

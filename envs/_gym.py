@@ -23,7 +23,10 @@ from gymnasium import spaces
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
-from ._env import ENVS, OBS_LIMIT, REASONS
+from ._env import OBS_LIMIT, PHALANGE_ENVS, REASONS
+from ._finger import FINGER_ENVS
+
+ENVS = {**PHALANGE_ENVS, **FINGER_ENVS}  # task name -> functional env class
 
 
 def reset_key(np_random: np.random.Generator) -> jax.Array:
@@ -96,7 +99,7 @@ def _compiled(name: str, fn, args, env, num_envs: int = 0):
 class PhalangeGymEnv(gym.Env):
     """One functional env behind the Gymnasium API (`gymnasium.make("jaxphal/...-v0")`).
 
-    Keyword arguments: `task` ("PhalangeTrack" | "PhalangeReach"), `render_mode`
+    Keyword arguments: `task` (a name of `ENVS`, e.g. "PhalangeTrack"), `render_mode`
     (None | "rgb_array" | "human"), `params` (an `EnvParams`), or overrides of
     `make_params` (e.g. `dt=0.005`, `horizon=8.0`).
     """
@@ -155,12 +158,8 @@ class PhalangeGymEnv(gym.Env):
         obs, self.state, reward, term, trunc, info = self._step(
             k, self.state, jnp.asarray(a), self.params
         )
-        info = {
-            "tip_error_mm": float(info["tip_error_mm"]),
-            "effort": float(info["effort"]),
-            "termination_reason": REASONS[int(info["termination_reason"])],
-            "t": float(info["t"]),
-        }
+        info = {k: float(v) for k, v in info.items()}
+        info["termination_reason"] = REASONS[int(info["termination_reason"])]
         if self.render_mode == "human":
             self.render()
         return _obs(obs), float(reward), bool(term), bool(trunc), info
@@ -243,12 +242,9 @@ class PhalangeVectorEnv(VectorEnv):
         term, trunc = np.array(term), np.array(trunc)
         done = term | trunc
         every = np.ones(self.num_envs, bool)
-        infos = {
-            "tip_error_mm": np.array(info["tip_error_mm"]),
-            "_tip_error_mm": every,
-            "termination_reason": np.array(info["termination_reason"]),
-            "_termination_reason": every,
-            "final_obs": _obs(info["final_observation"]),
-            "_final_obs": done,
-        }
+        infos = {}
+        for k, v in info.items():
+            if k != "final_observation":
+                infos.update({k: np.array(v), f"_{k}": every})
+        infos.update(final_obs=_obs(info["final_observation"]), _final_obs=done)
         return _obs(obs), np.array(reward), term, trunc, infos

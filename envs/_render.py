@@ -1,4 +1,5 @@
-"""Pictures of an env state: phalange, tendons (shaded by force) and the desired tip.
+"""Pictures of an env state: the segments, the tendon paths (shaded by force) and the
+desired tip.
 
 Two orthographic views of {0}: the side (seen along Z0) and the front (seen along X0),
 drawn with matplotlib on an Agg canvas for "rgb_array"; "human" shows the same
@@ -7,25 +8,25 @@ figure in a pyplot window.
 
 from __future__ import annotations
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from jaxphal import plant as phys
 
-from . import _tasks as tasks
 
-
-@jax.jit
-def _scene(state, params):
-    """What a frame shows, in one compiled call [m]: the base and tip, the insertions,
-    the SE forces / F_max, the target and the episode's desired path (120 points)."""
-    ph = params.physics
-    r = phys.readout(state.plant, ph)
-    want = tasks.desired(state.task, state.t, ph.phalange.length)[0]
+@functools.partial(jax.jit, static_argnums=0)
+def _scene(env, state, params):
+    """What a frame shows, in one compiled call [m]: each segment's base and tip, the
+    tendon paths, the SE forces / F_max, the target and the episode's desired tip path
+    (120 points)."""
+    r = phys.readout(state.plant, params.physics)
+    want = env.desired_tip(state.task, state.t, params)
     ts = jnp.linspace(0.0, params.horizon, 120)
-    path = jax.vmap(lambda t: tasks.desired(state.task, t, ph.phalange.length)[0])(ts)
-    return r.base[0], r.tip, r.insertion, r.f_se / params.f_max, want, path
+    path = jax.vmap(lambda t: env.desired_tip(state.task, t, params))(ts)
+    return r.base, r.segment_tip, r.path, r.f_se / params.f_max, want, path
 
 
 class Renderer:
@@ -47,7 +48,8 @@ class Renderer:
         fig = Figure(figsize=(w / 80, h / 80), dpi=80)
         FigureCanvasAgg(fig)
         org = np.asarray(params.physics.mtu.origins) * 1e3
-        lim = 1.1 * float(params.physics.phalange.length) * 1e3
+        ph = params.physics.phalange
+        lim = 1.1 * float(np.linalg.norm(ph.rest_bases()[-1] + ph.tip[-1])) * 1e3
         views = (("side (along Z0)", 0, "X0 [mm]"), ("front (along X0)", 2, "Z0 [mm]"))
         self._lines = []
         for i, (title, axis, label) in enumerate(views):
@@ -55,12 +57,12 @@ class Renderer:
             moving = {"animated": True}
             path = ax.plot([], [], color="0.75", lw=1, ls="--", label="desired path", **moving)[0]
             mtus = [ax.plot([], [], lw=1.5, **moving)[0] for _ in range(n_mtu)]
-            bone = ax.plot(
-                [], [], color="0.2", lw=8, solid_capstyle="round", label="phalange", **moving
+            bones = ax.plot(
+                [], [], color="0.2", lw=8, solid_capstyle="round", label="segments", **moving
             )[0]
             ax.plot(org[:, axis], org[:, 1], "s", color="0.4", ms=4)
             want = ax.plot([], [], "*", color="C1", ms=12, label="target", **moving)[0]
-            self._lines.append((axis, path, mtus, bone, want))
+            self._lines.append((axis, path, mtus, bones, want))
             ax.set_xlim(-lim, lim)
             ax.set_ylim(-0.15 * lim, lim)
             ax.set_aspect("equal")
@@ -76,22 +78,24 @@ class Renderer:
         self._fig = fig
 
     def draw(self, env, state, params):
-        base, tip, ins, force, want, path = (np.asarray(x) for x in _scene(state, params))
-        base, tip, ins, want, path = (x * 1e3 for x in (base, tip, ins, want, path))  # mm
+        base, tip, tendon, force, want, path = (np.asarray(x) for x in _scene(env, state, params))
+        base, tip, tendon, want, path = (x * 1e3 for x in (base, tip, tendon, want, path))  # mm
         if self._fig is None:
             self._build(env, params, len(force))
-        org = np.asarray(params.physics.mtu.origins) * 1e3
+        # The segments as one line broken between them (NaN), base to tip each.
+        gap = np.full_like(base, np.nan)
+        bone = np.stack([base, tip, gap], axis=1).reshape(-1, 3)
         fig = self._fig
         fig.canvas.restore_region(self._background)
-        for axis, path_line, mtus, bone, want_line in self._lines:
+        for axis, path_line, mtus, bones, want_line in self._lines:
             path_line.set_data(path[:, axis], path[:, 1])
             for k, line in enumerate(mtus):
                 shade = min(max(float(force[k]), 0.0), 1.0)
-                line.set_data([org[k, axis], ins[k, axis]], [org[k, 1], ins[k, 1]])
+                line.set_data(tendon[k, :, axis], tendon[k, :, 1])
                 line.set_color((0.9 * shade + 0.1, 0.2, 0.8 * (1 - shade)))
-            bone.set_data([base[axis], tip[axis]], [base[1], tip[1]])
+            bones.set_data(bone[:, axis], bone[:, 1])
             want_line.set_data([want[axis]], [want[1]])
-            for line in (path_line, *mtus, bone, want_line):
+            for line in (path_line, *mtus, bones, want_line):
                 line.axes.draw_artist(line)
         self._title.set_text(f"{env.name}  t = {float(state.t):.2f} s")
         fig.draw_artist(self._title)

@@ -5,12 +5,13 @@ A policy is a pair of pure functions (gymnax/optax style):
     pstate = policy.init(params)
     action, pstate = policy.act(key, pstate, obs, env_state, params)
 
-`pd_cns(...)` is the paper's virtual CNS (docs/model.md Secs. 4 and 6): a virtual phalange,
-identical to the real one, whose tip is driven along the planned path, and one PD
-muscle-tendon controller per MTU, F_CF,i = max(0, K_P eps_i + R_D eps_i' + F_PT) with
-eps_i = (real - virtual) tendon length (eq. 17; the integral of eps_i' from equal
-lengths). It reads the real tendon lengths and rates from the observation, and the plan
-from the env state (the CNS knows what it intends). The paper's gains need a control
+`pd_cns(...)` is the paper's virtual CNS (docs/model.md Secs. 4, 6 and 11): a virtual
+phalange or finger, identical to the real one, driven along the planned path (the
+phalange at its tip, the finger at its joints), and one PD muscle-tendon controller per
+MTU, F_CF,i = max(0, K_P eps_i + R_D eps_i' + F_PT) with eps_i = (real - virtual)
+tendon length (eq. 17; the integral of eps_i' from equal lengths). It reads the real
+tendon lengths and rates (what the observation scales), and the plan from the env
+state (the CNS knows what it intends). The paper's gains need a control
 interval of 1 ms or less: K_P = 6.7e3 N/m closes a loop of ~500 rad/s through the free
 joint, which a 10 ms zero-order hold destabilises (see the README).
 """
@@ -26,6 +27,7 @@ import jax.numpy as jnp
 from jaxphal import plant as phys
 
 from . import _env
+from . import _finger_tasks as finger_tasks
 from . import _tasks as tasks
 
 
@@ -54,11 +56,11 @@ def random_uniform() -> Policy:
 
 
 def pretension() -> Policy:
-    """Hold every MTU at the pre-tension F_PT (the start equilibrium)."""
+    """Hold the activations of the start equilibrium (`EnvParams.a0`: the pre-tension
+    F_PT on every MTU of the phalange; on the finger, what holds it straight)."""
 
     def act(key, ps, obs, s, params):
-        f_pt = params.physics.controller.pretension
-        return jnp.full(params.physics.n_mtu, f_pt / params.f_max), ps
+        return params.a0, ps
 
     return Policy(lambda params: (), act, "pretension")
 
@@ -68,10 +70,18 @@ class CNSState(NamedTuple):
     t: jax.Array  # [s]
 
 
-def pd_cns(kp: float | None = None, rd: float | None = None, n_sub: int = 1) -> Policy:
-    """The paper's virtual CNS as a policy. Gains K_P [N/m], R_D [N s/m] default to
-    `params.physics.controller`; the virtual phalange is advanced with ROS2 (`n_sub`
-    substeps per control interval) along `tasks.plan`."""
+def _command(task, t, physics):
+    """The planned tip velocity [m/s] of a phalange task, or joint rates [rad/s] (N, 3)
+    of a finger task: what the virtual chain's drives follow."""
+    if isinstance(task, finger_tasks.FingerTask):
+        return finger_tasks.plan(task, t)[1]
+    return tasks.plan(task, t, physics.phalange.length, projected=True)[1]
+
+
+def pd_cns(kp=None, rd=None, n_sub: int = 1) -> Policy:
+    """The paper's virtual CNS as a policy. Gains K_P [N/m], R_D [N s/m] (scalars or one
+    per MTU) default to `params.physics.controller`; the virtual chain is advanced with
+    ROS2 (`n_sub` substeps per control interval) along the task's plan."""
 
     def init(params):
         return CNSState(phys.rest_virtual(params.physics), jnp.zeros(()))
@@ -83,13 +93,12 @@ def pd_cns(kp: float | None = None, rd: float | None = None, n_sub: int = 1) -> 
         ctl = ph.controller
         k_p = ctl.kp if kp is None else kp
         r_d = ctl.rd if rd is None else rd
-        at = _env.obs_layout(ph.n_mtu)
-        length = s.rest_length + obs[at["length"]] * _env._LEN
-        rate = obs[at["length_rate"]] * _env._LEN_RATE
+        r = phys.readout(s.plant, ph)
         v_len, v_rate = phys.virtual_tendons(ps.virtual, ph)
-        f_cf = jnp.maximum(k_p * (length - v_len) + r_d * (rate - v_rate) + ctl.pretension, 0.0)
-        v_cmd = lambda t: tasks.plan(s.task, t, ph.phalange.length, projected=True)[1]  # noqa: E731
-        virtual = phys.advance_virtual(ps.virtual, v_cmd, ps.t, ph, params.dt, n_sub)
+        f_cf = k_p * (r.length - v_len) + r_d * (r.length_rate - v_rate) + ctl.pretension
+        f_cf = jnp.maximum(f_cf, 0.0)
+        cmd = lambda t: _command(s.task, t, ph)  # noqa: E731
+        virtual = phys.advance_virtual(ps.virtual, cmd, ps.t, ph, params.dt, n_sub)
         return f_cf / params.f_max, CNSState(virtual, ps.t + params.dt)
 
     return Policy(init, act, "pd_cns")
@@ -102,8 +111,9 @@ def rollout(env, policy: Policy, params, key, num_envs: int, num_steps: int | No
     """Run `num_envs` episodes (one per key split) for `num_steps` control intervals
     (default: one horizon) with `step_env` (no auto-reset; a finished episode's later
     steps are masked out). Returns dict of arrays: per-env `return`, `length`,
-    `terminated`, `reason`, `mean_tip_error_mm`, and the per-step `tip` and `desired`
-    positions of env 0."""
+    `terminated`, `reason`, the mean over the steps before a termination of every error
+    the env's info reports (`mean_tip_error_mm`, for a finger task also
+    `mean_posture_error_deg`), and the per-step `tip` and `desired` tip of env 0."""
     if num_steps is None:
         num_steps = int(round(float(params.horizon) / float(params.dt)))
     keys = jax.random.split(key, num_envs)
@@ -124,9 +134,9 @@ def rollout(env, policy: Policy, params, key, num_envs: int, num_steps: int | No
                 live=live,
                 terminated=te & live,
                 reason=jnp.where(live, info["termination_reason"], 0),
-                err=jnp.where(live & ~te, info["tip_error_mm"], 0.0),
+                err={k: jnp.where(live & ~te, info[k], 0.0) for k in _errors(info)},
                 tip=phys.readout(s2.plant, params.physics).tip,
-                desired=tasks.desired(s2.task, s2.t, params.physics.phalange.length)[0],
+                desired=env.desired_tip(s2.task, s2.t, params),
             )
             return (obs2, s2, ps, done | te | tr), out
 
@@ -139,7 +149,7 @@ def rollout(env, policy: Policy, params, key, num_envs: int, num_steps: int | No
             length=jnp.sum(out["live"]),
             terminated=jnp.any(out["terminated"]),
             reason=jnp.max(out["reason"]),
-            mean_tip_error_mm=jnp.sum(out["err"]) / jnp.maximum(n_ok, 1),
+            **{f"mean_{k}": jnp.sum(e) / jnp.maximum(n_ok, 1) for k, e in out["err"].items()},
             tip=out["tip"],
             desired=out["desired"],
         )
@@ -147,3 +157,8 @@ def rollout(env, policy: Policy, params, key, num_envs: int, num_steps: int | No
     res = jax.jit(jax.vmap(one))(keys)
     res["tip"], res["desired"] = res["tip"][0], res["desired"][0]
     return res
+
+
+def _errors(info) -> list[str]:
+    """The error entries of a step's info (`tip_error_mm`, `posture_error_deg`, ...)."""
+    return [k for k in info if k.endswith(("_mm", "_deg"))]

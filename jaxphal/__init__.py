@@ -1,8 +1,9 @@
 """jaxphal: a differentiable JAX simulator of a phalange moved by four muscle-tendon units.
 
 Importing jaxphal turns on float64 (`jax_enable_x64`): the model is stiff and needs it.
-It also registers the Gymnasium ids ``jaxphal/PhalangeTrack-v0`` and
-``jaxphal/PhalangeReach-v0``. Everything else loads on first use (the names below are
+It also registers the Gymnasium ids ``jaxphal/PhalangeTrack-v0``,
+``jaxphal/PhalangeReach-v0``, ``jaxphal/FingerPose-v0``, ``jaxphal/FingerReach-v0`` and
+``jaxphal/FingerTrack-v0``. Everything else loads on first use (the names below are
 imported lazily), so `import jaxphal` and the command line's quick answers stay fast.
 """
 
@@ -130,7 +131,8 @@ def __dir__():
 
 # Gymnasium ids -> task names of `jaxphal.envs.ENVS` (entry points as strings: nothing of
 # jaxphal.envs is imported until an env is made).
-GYM_IDS = {"jaxphal/PhalangeTrack-v0": "PhalangeTrack", "jaxphal/PhalangeReach-v0": "PhalangeReach"}
+_TASKS = ("PhalangeTrack", "PhalangeReach", "FingerPose", "FingerReach", "FingerTrack")
+GYM_IDS = {f"jaxphal/{task}-v0": task for task in _TASKS}
 
 
 def _register_gym_ids() -> None:

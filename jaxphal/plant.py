@@ -5,7 +5,8 @@ agent of `jaxphal.envs` sets), and the virtual phalange driven at its tip (what 
 paper's PD CNS follows): the equations and state classes (`Body`, `Muscles`) of
 `simulate` (docs/model.md Secs. 2-7), advanced over one control interval with the
 input held (zero-order hold) by ROS2, a fixed-step Rosenbrock-W method with one
-Jacobian per interval (`jaxphal._rosenbrock.ros2`). Pure and jit-/vmap-able:
+Jacobian per interval or per `n_sub / n_jac` substeps (`jaxphal._rosenbrock.ros2`).
+Pure and jit-/vmap-able:
 
     y = plant.rest(params)
     y = plant.advance(y, f_cf, params, dt=0.01, n_sub=2)
@@ -28,10 +29,12 @@ from ._dynamics import (
     Muscles,
     _at,
     _kinematics,
+    _with_ground,
     actuated_real,
     driven_virtual,
     initial_state,
     tendons,
+    tmatvec,
 )
 from ._params import Params
 from ._rosenbrock import ros2
@@ -54,7 +57,8 @@ __all__ = [
 
 
 class Plant(eqx.Module):
-    """The real phalange and its MTUs (33 numbers for four MTUs; `mtu.eps` is None)."""
+    """The real chain and its MTUs (33 numbers for the phalange and four MTUs, 81 for
+    the finger and six; `mtu.eps` is None)."""
 
     real: Body
     mtu: Muscles
@@ -74,18 +78,22 @@ def rates(y: Plant, f_cf, params: Params) -> Plant:
     return Plant(a.d_body, Muscles(a.dq_se, a.dq_pe, a.dp_dm, None))
 
 
-def advance(y: Plant, f_cf, params: Params, dt, n_sub: int) -> Plant:
+def advance(y: Plant, f_cf, params: Params, dt, n_sub: int, n_jac: int = 1) -> Plant:
     """The plant after `dt` [s] with `f_cf` [N] held: `n_sub` ROS2 substeps, the SE
-    extensions treated as the tension-only kinks they are (see `ros2`)."""
-    return _advance(
-        y,
-        lambda t, x: rates(x, f_cf, params),
-        0.0,
-        dt,
-        n_sub,
-        lambda x: x.real,
-        lambda x: x.mtu.q_se,
-    )
+    extensions treated as the tension-only kinks they are (see `ros2`), the Jacobian
+    formed `n_jac` times (once per `n_sub / n_jac` substeps). A chain needs one per
+    millisecond or so in fast motion: the joint couplings between moving segments are
+    stiff in coordinates that turn with the joints, which a frozen Jacobian misses."""
+    if n_sub % n_jac:
+        raise ValueError(f"n_jac: must divide n_sub = {n_sub}, got {n_jac}")
+
+    def piece(i, x):
+        field = lambda t, z: rates(z, f_cf, params)  # noqa: E731
+        return _advance(
+            x, field, 0.0, dt / n_jac, n_sub // n_jac, lambda z: z.real, lambda z: z.mtu.q_se
+        )
+
+    return piece(0, y) if n_jac == 1 else jax.lax.fori_loop(0, n_jac, piece, y)
 
 
 class Readout(eqx.Module):
@@ -96,6 +104,11 @@ class Readout(eqx.Module):
     tip: Float[Array, 3]  # the last segment's tip O12 [m]
     tip_vel: Float[Array, 3]  # [m/s]
     base: Float[Array, "N 3"]  # base points O11 [m]
+    segment_tip: Float[Array, "N 3"]  # tips O12 [m]
+    gap: Float[Array, "N 3"]  # joint gaps: O11 - the parent's tip (or the anchor) [m]
+    theta: Float[Array, "N 3"]  # joint displacements theta_k [rad], child body axes
+    omega_rel: Float[Array, "N 3"]  # joint rates R_k^T (w_k - w_parent) [rad/s]
+    path: Float[Array, "n p 3"]  # tendon path points, origin to insertion [m]
     insertion: Float[Array, "n 3"]  # P_i [m]
     length: Float[Array, " n"]  # tendon path lengths [m]
     length_rate: Float[Array, " n"]  # d length / dt [m/s]
@@ -103,43 +116,66 @@ class Readout(eqx.Module):
 
 
 def readout(y: Plant, params: Params) -> Readout:
-    body = y.real
+    body, ph = y.real, params.phalange
     k = _kinematics(body, params)
     tip, tip_vel = _at(body, k, k.arm_tip)
     base = _at(body, k, k.arm_base)[0]
+    par = np.array(ph.parent)
+    gap = base - _with_ground(tip, ph.base)[par]
+    omega_rel = k.omega_b - tmatvec(body.rot, _with_ground(k.omega, 0.0)[par])
     t = tendons(body, k, params)
     f_se = params.mtu.kse * jnp.maximum(y.mtu.q_se, 0.0)
     return Readout(
-        body.rot, k.omega, tip[-1], tip_vel[-1], base, t.insertion, t.length, -t.speed, f_se
+        body.rot,
+        k.omega,
+        tip[-1],
+        tip_vel[-1],
+        base,
+        tip,
+        gap,
+        body.theta,
+        omega_rel,
+        t.points,
+        t.insertion,
+        t.length,
+        -t.speed,
+        f_se,
     )
 
 
 class VirtualPhalange(eqx.Module):
-    """The emulated CNS's virtual phalange and its tip drive spring (docs/model.md Sec. 4)."""
+    """The emulated CNS's virtual chain and its drive springs (docs/model.md Secs. 4, 11):
+    at the tip (`q_d`) for tip paths, at every joint (`q_r`) for joint paths."""
 
     virtual: Body
-    q_d: Float[Array, 3]  # drive spring displacement [m]
+    q_d: Float[Array, 3] | None  # tip drive spring displacement [m]
+    q_r: Float[Array, "N 3"] | None  # joint drive springs [rad]
 
 
 def rest_virtual(params: Params) -> VirtualPhalange:
+    """At rest, driven as `params.path.kind` says (at the tip or the joints)."""
     y = initial_state(params, energy=False)
-    return VirtualPhalange(y.virtual, y.q_d)
+    return VirtualPhalange(y.virtual, y.q_d, y.q_r)
 
 
-def virtual_rates(y: VirtualPhalange, v_cmd, params: Params) -> VirtualPhalange:
-    """dy/dt with the tip driven at velocity `v_cmd` (3,) [m/s] (eqs. 24-28)."""
+def virtual_rates(y: VirtualPhalange, cmd, params: Params) -> VirtualPhalange:
+    """dy/dt with the tip driven at the velocity `cmd` (3,) [m/s] (eqs. 24-28), or the
+    joints at the relative angular velocities `cmd` (N, 3) [rad/s] (Sec. 11)."""
     k = _kinematics(y.virtual, params)
-    v = driven_virtual(y.virtual, k, y.q_d, v_cmd, params)
-    return VirtualPhalange(v.d_body, v.qd_dot)
+    if y.q_d is not None:
+        v = driven_virtual(y.virtual, k, y.q_d, cmd, params)
+    else:
+        v = driven_virtual(y.virtual, k, None, None, params, y.q_r, cmd)
+    return VirtualPhalange(v.d_body, v.qd_dot, v.qr_dot)
 
 
 def advance_virtual(
-    y: VirtualPhalange, v_cmd: Callable, t0, params: Params, dt, n_sub: int
+    y: VirtualPhalange, cmd: Callable, t0, params: Params, dt, n_sub: int
 ) -> VirtualPhalange:
-    """The virtual phalange after `dt` [s] from time `t0` [s], its tip driven at the
-    velocity `v_cmd(t)` [m/s]: `n_sub` ROS2 substeps."""
+    """The virtual chain after `dt` [s] from time `t0` [s], driven at `cmd(t)` (see
+    `virtual_rates`): `n_sub` ROS2 substeps."""
     return _advance(
-        y, lambda t, x: virtual_rates(x, v_cmd(t), params), t0, dt, n_sub, lambda x: x.virtual
+        y, lambda t, x: virtual_rates(x, cmd(t), params), t0, dt, n_sub, lambda x: x.virtual
     )
 
 

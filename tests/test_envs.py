@@ -37,7 +37,9 @@ def track():
     return envs.PhalangeTrack()
 
 
-@pytest.mark.parametrize("name", sorted(envs.IDS))
+@pytest.mark.parametrize(
+    "name", ["PhalangeReach", "PhalangeTrack"]
+)  # the finger's: test_finger_envs
 def test_gymnasium_env_checker(name):
     env = gym.make(envs.IDS[name], render_mode="rgb_array")
     check_env(env.unwrapped)
@@ -105,11 +107,16 @@ def test_spaces_are_normalised_float32():
     assert obs.dtype == np.float32 and env.observation_space.contains(obs)
 
 
-def test_gymnasium_matches_functional(track):
+# FingerTrack's (~30 s of compiling) in the slow suite.
+@pytest.mark.parametrize(
+    "task", ["PhalangeTrack", pytest.param("FingerTrack", marks=pytest.mark.slow)]
+)
+def test_gymnasium_matches_functional(task):
     """Same seed and actions: the adapter's trajectory is the functional env's, bitwise."""
+    track = envs.ENVS[task]()
     params = track.default_params
-    acts = np.random.default_rng(1).uniform(-1.0, -0.5, (30, 4))  # activations 0-0.25
-    env = envs.PhalangeGymEnv("PhalangeTrack", params=params)
+    acts = np.random.default_rng(1).uniform(-1.0, -0.5, (30, track.num_actions))  # a 0-0.25
+    env = envs.PhalangeGymEnv(task, params=params)
     gym_obs, _ = env.reset(seed=11)
     gym_rows = [(gym_obs, ())]
     for a in acts:
@@ -225,11 +232,10 @@ def test_spaces_follow_the_physics():
     for cls in envs.ENVS.values():
         env = cls()
         params = env.default_params
-        n = params.physics.n_mtu
-        assert env.num_actions == n and env.obs_size == 31 + 4 * n
+        assert env.num_actions == params.physics.n_mtu
         obs, s = env.reset(jax.random.PRNGKey(0), params)
         assert obs.shape == (env.obs_size,) and s.last_action.shape == (env.num_actions,)
-    assert envs.OBS_SIZE == envs.PhalangeTrack().obs_size
+    assert envs.OBS_SIZE == envs.PhalangeTrack().obs_size == 31 + 4 * 4
     physics = envs.PhalangeTrack().default_params.physics
     three = eqx.tree_at(
         lambda p: (p.mtu.insertions, p.mtu.origins),

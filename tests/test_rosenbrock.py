@@ -167,7 +167,12 @@ def test_blocks_must_increase_within_the_state(blocks):
         Rodas4(blocks=blocks).init(NONLINEAR, 0.0, 1.0, jnp.ones(7), None)
 
 
-@pytest.mark.parametrize("case", ["flexion", "adduction", "circumduction"])
+# flexion in the default suite (about a minute); the other cases have the same block
+# structure and run in the slow suite.
+@pytest.mark.parametrize(
+    "case",
+    ["flexion", *(pytest.param(c, marks=pytest.mark.slow) for c in ("adduction", "circumduction"))],
+)
 def test_model_jacobian_is_block_lower_triangular(case):
     """What `solve` tells Rodas4 (`State`'s causal order): the CNS (virtual body, drive
     spring) ignores the plant, and nothing reads the energy ledger. Checked exactly at

@@ -42,7 +42,11 @@ def test_vmap_over_gains_matches_individual_runs(short):
         np.testing.assert_allclose(batched[i], single, rtol=tol, atol=tol * 5e-3)
 
 
+@pytest.mark.slow
 def test_grad_composes_and_matches_forward_mode(short):
+    """Slow (~2 min): reverse = forward mode is also checked in the default suite by
+    test_gradients.py::test_forward_and_reverse_modes_agree."""
+
     def loss(kp, adjoint):
         traj = jp.solve(
             jp.set_param(short.params, "controller.kp", kp), short.options, adjoint=adjoint
