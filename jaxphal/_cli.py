@@ -48,6 +48,25 @@ def _add_config_args(p: argparse.ArgumentParser) -> None:
     )
 
 
+def _add_per_mtu_arg(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--per-mtu",
+        action="store_true",
+        help="give controller.kp and controller.rd one value per MTU (a single value "
+        "repeated), so that they are tuned, differentiated or swept MTU by MTU "
+        "(e.g. controller.kp[2])",
+    )
+
+
+def _load(args, extra=()):
+    """The config of CASE with its --set overrides and `extra` ones; with --per-mtu,
+    its gains one per MTU (`jaxphal._config.per_mtu`)."""
+    from ._config import load_config, per_mtu
+
+    config = load_config(args.config, [*args.set, *extra])
+    return per_mtu(config) if args.per_mtu else config
+
+
 def use_cpu_devices(n: int | None) -> None:
     """Give JAX's CPU backend `n` devices; only before JAX has started. `n` None: one per
     usable core, unless JAX_NUM_CPU_DEVICES or XLA_FLAGS already set a count or JAX has
@@ -298,10 +317,9 @@ def cmd_grad(args) -> int:
 
     import numpy as np
 
-    from ._config import load_config
     from ._grad import Objective, value_and_grad
 
-    config = load_config(args.config, args.set)
+    config = _load(args)
     objective = Objective.parse(args.loss)
     t0 = time.perf_counter()
     value, grads, mode, _ = value_and_grad(config, _wrt(args.wrt), objective, args.mode)
@@ -328,14 +346,20 @@ def cmd_grad(args) -> int:
 
 
 def cmd_tune(args) -> int:
-    from ._config import load_config
+    import numpy as np
+
     from ._grad import Objective, TuningStopped, tune
+    from ._paths import offset_shape
 
     if args.knots < 0:
         raise CLIError(f"--knots: must be >= 0, got {args.knots}")
-    # K zero knots as a config value, so they get its checks (t_start < t_end with knots).
-    knots = [f"command.offsets={[[0.0, 0.0, 0.0]] * args.knots}"] if args.knots else []
-    config = load_config(args.config, [*args.set, *knots])
+    config = _load(args)
+    if args.knots:
+        # K zero knots, shaped for the path (tip or joints), as a config value, so they get
+        # its checks (t_start < t_end with knots).
+        p = config.params
+        zeros = np.zeros((args.knots, *offset_shape(p.path.kind, p.n_segment)))
+        config = _load(args, [f"command.offsets={zeros.tolist()}"])
     wrt = _wrt(args.wrt)
     if "command.offsets" in wrt and config.params.command.offsets.shape[0] == 0:
         raise CLIError("command.offsets: the config has no knots; add --knots K (e.g. 8)")
@@ -372,16 +396,16 @@ def _tip_comparison(before, after, path) -> None:
     from ._solve import simulate
 
     trajs = [jax.tree_util.tree_map(np.asarray, simulate(c)) for c in (before, after)]
-    tip_paths(trajs[0], trajs[1], path, before.params.path.kind)
+    commanded = bool(np.any(np.asarray(after.params.command.offsets)))
+    tip_paths(trajs[0], trajs[1], path, before.params.path.kind, commanded)
 
 
 def cmd_sensitivity(args) -> int:
-    from ._config import load_config
     from ._figures import sensitivity_bars
     from ._grad import SENSITIVITY_METRICS, sensitivities
     from .files import csv_text, staged_dir, write_atomic
 
-    config = load_config(args.config, args.set)
+    config = _load(args)
     rows, values = sensitivities(config)
     out = Path(args.out) if args.out else Path("out") / f"{Path(args.config).stem}_sensitivity"
     names = list(rows[0])
@@ -404,14 +428,13 @@ def cmd_sensitivity(args) -> int:
 def cmd_sweep(args) -> int:
     import jax
 
-    from ._config import load_config
     from ._figures import sweep_figures
     from ._sweep import parse_grid, sweep
     from .files import versions, write_json
 
     if args.cpu_devices is not None:
         use_cpu_devices(args.cpu_devices)
-    config = load_config(args.config, args.set)
+    config = _load(args)
     grid = dict(parse_grid(g) for g in args.grid)
     if len(grid) != len(args.grid):
         raise CLIError("--grid: a parameter is given twice")
@@ -622,8 +645,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     objective_help = (
         "objective: default (tracking_mse_mm2 + active_effort, each normalised "
-        "at the start) or NAME[=WEIGHT],... from tracking_mse_mm2, tip_mse_mm2, "
-        "effort, active_effort, peak_force, slack_penalty"
+        "at the start) or NAME[=WEIGHT],... from tracking_mse_mm2, tip_mse_mm2 (tip "
+        "paths), angle_mse_deg2 (joint paths), effort, active_effort, peak_force, "
+        "slack_penalty"
     )
     p = sub.add_parser(
         "grad",
@@ -638,6 +662,7 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="PATHS",
         help="comma-separated traced parameters, e.g. controller.kp,controller.rd",
     )
+    _add_per_mtu_arg(p)
     p.add_argument("--loss", default="tracking_mse_mm2", help=objective_help)
     p.add_argument(
         "--mode",
@@ -652,11 +677,16 @@ def build_parser() -> argparse.ArgumentParser:
         help="gradient-tune parameters (optax Adam); writes history, best.toml, figure",
         description="Tune parameters with Adam on log-parameters (positive ones) and "
         "gradient clipping. DIR gets history.csv (every step), best.toml (a complete "
-        "config), summary.json, loss_curve.png and tip_paths.png. With --wrt "
-        "command.offsets it optimises the commanded tip path (trajectory optimisation).",
+        "config), summary.json, loss_curve.png and tip_paths.png. A gain given once for "
+        "every MTU is tuned as one number; with --per-mtu (or one value per MTU in the "
+        "config) each MTU's gain is tuned. With --wrt command.offsets it optimises the "
+        "commanded path (trajectory optimisation): the tip path's offsets [m] on tip "
+        "paths (loss e.g. tip_mse_mm2), the joint angles' [rad] on joint paths (loss e.g. "
+        "angle_mse_deg2).",
     )
     _add_config_args(p)
     p.add_argument("--wrt", required=True, metavar="PATHS", help="comma-separated parameters")
+    _add_per_mtu_arg(p)
     p.add_argument("--steps", type=int, required=True, help="optimisation steps")
     p.add_argument("--loss", default="default", help=objective_help)
     p.add_argument(
@@ -669,7 +699,8 @@ def build_parser() -> argparse.ArgumentParser:
         "--knots",
         type=int,
         default=0,
-        help="start command.offsets at K zero knots (trajectory optimisation)",
+        help="start command.offsets at K zero knots (trajectory optimisation), each the "
+        "tip's [x, y, z] (tip paths) or one [x, y, z] per joint (joint paths)",
     )
     p.add_argument("--mode", default="auto", choices=("auto", "forward", "reverse"))
     p.add_argument("--out", required=True, metavar="DIR", help="output directory")
@@ -680,10 +711,13 @@ def build_parser() -> argparse.ArgumentParser:
         "sensitivity",
         help="normalised sensitivities of tracking, peak force and effort",
         description="d log(metric) / d log(parameter) of tracking_mse_mm2, peak tendon force "
-        "and effort with respect to every physical and controller parameter (reverse mode). "
-        "Writes DIR/sensitivity.csv and DIR/sensitivity.png.",
+        "and effort with respect to every physical and controller parameter the model reads "
+        "(reverse mode): segments, joints, the path's drive, gains, MTU values and "
+        "geometry (origins, via points, insertions: the moment arms). Writes "
+        "DIR/sensitivity.csv and DIR/sensitivity.png.",
     )
     _add_config_args(p)
+    _add_per_mtu_arg(p)
     p.add_argument("--out", metavar="DIR", help="default: out/<config>_sensitivity")
     p.add_argument("-q", "--quiet", action="store_true")
     p.set_defaults(func=cmd_sensitivity)
@@ -707,6 +741,7 @@ def build_parser() -> argparse.ArgumentParser:
         "joint.kr[0]; repeatable (full factorial unless --zip)",
     )
     p.add_argument("--zip", action="store_true", help="pair the grids element-wise")
+    _add_per_mtu_arg(p)
     p.add_argument(
         "--chunk",
         type=int,
@@ -772,7 +807,11 @@ def build_parser() -> argparse.ArgumentParser:
         "learning_curve.png and eval.json. A new run (no --resume) first removes an earlier "
         "run's files from DIR.",
     )
-    p.add_argument("--env", default="PhalangeTrack", help="PhalangeTrack or PhalangeReach")
+    p.add_argument(
+        "--env",
+        default="PhalangeTrack",
+        help="PhalangeTrack, PhalangeReach, FingerPose, FingerReach or FingerTrack",
+    )
     p.add_argument("--out", required=True, metavar="DIR", help="output directory, e.g. runs/track")
     p.add_argument("--steps", type=_positive(int), default=3_000_000, help="total env steps")
     p.add_argument("--num-envs", type=_positive(int), default=128)

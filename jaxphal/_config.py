@@ -22,7 +22,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._params import MTU, Command, Config, Controller, Drive, Joint, Options, Params, Path, Phalange
-from ._paths import JOINT_KINDS, KINDS, TIP_KINDS
+from ._paths import JOINT_KINDS, KINDS, TIP_KINDS, offset_shape
 
 
 class ConfigError(ValueError):
@@ -32,9 +32,10 @@ class ConfigError(ValueError):
 @dataclasses.dataclass(frozen=True)
 class Spec:
     # "float" | "vec3" | "points" | "int" | "bool" | "choice", and for chains:
-    # "floats" (a number, or one per segment), "vec3s" ([x, y, z], or one per segment),
-    # "ints", "strings", "paths" (per MTU, a list of [x, y, z]), "int_paths" (per MTU,
-    # a list of ints)
+    # "floats" (a number, or one per segment or, with per = "MTU", per MTU), "vec3s"
+    # ([x, y, z], or one per segment), "ints", "strings", "paths" (per MTU, a list of
+    # [x, y, z]), "int_paths" (per MTU, a list of ints), "knots" (per knot, [x, y, z] or
+    # one [x, y, z] per segment)
     kind: str
     unit: str
     doc: str
@@ -44,6 +45,7 @@ class Spec:
     limit: float | None = None  # |value| <= limit (an upper bound where check is ">0")
     limit_text: str = ""  # how messages name the limit, e.g. "pi/2"
     empty: bool = False  # a required list that may be empty (no MTUs)
+    per: str = "segment"  # what a "floats" list has one value per: "segment" | "MTU"
 
 
 _RR = ("flexion", "adduction")  # rest-to-rest tip kinds
@@ -93,8 +95,8 @@ SCHEMA: dict[str, dict[str, Spec]] = {
         ),
     },
     "controller": {
-        "kp": Spec("float", "N/m", "MTC proportional gain K_P", ">=0"),
-        "rd": Spec("float", "N s/m", "MTC derivative gain R_D", ">=0"),
+        "kp": Spec("floats", "N/m", "MTC proportional gain K_P (or one per MTU)", ">=0", per="MTU"),
+        "rd": Spec("floats", "N s/m", "MTC derivative gain R_D (or one per MTU)", ">=0", per="MTU"),
         # > 0: F_PT normalises `slack_penalty` (NaN at 0).
         "pretension": Spec("float", "N", "pre-tension F_PT", ">0"),
     },
@@ -165,10 +167,11 @@ SCHEMA: dict[str, dict[str, Spec]] = {
     },
     "command": {
         "offsets": Spec(
-            "points",
-            "m",
-            "offsets of the commanded tip path at uniform knots "
-            "from trajectory.t_start to sim.t_end (trajectory optimisation)",
+            "knots",
+            "",  # m on tip paths, rad on joint paths (the doc says)
+            "offsets of the commanded path at uniform knots from trajectory.t_start to "
+            "sim.t_end (trajectory optimisation): per knot, the tip's [x, y, z] (tip "
+            "paths, m) or one [x, y, z] per joint, body axes (joint paths, rad)",
             default=(),
         ),
     },
@@ -291,10 +294,10 @@ def _int(key: str, v: Any) -> int:
 def _value(key: str, v: Any, spec: Spec) -> Any:
     if spec.kind == "float":
         return _number(key, v, spec)
-    if spec.kind == "floats":  # one number, or one per segment
+    if spec.kind == "floats":  # one number, or one per segment (or MTU)
         if isinstance(v, list | tuple):
             if not v:
-                raise ConfigError(f"{key}: expected a number or one number per segment, got []")
+                raise ConfigError(f"{key}: expected a number or one number per {spec.per}, got []")
             return [_number(f"{key}[{i}]", x, spec) for i, x in enumerate(v)]
         return _number(key, v, spec)
     if spec.kind == "vec3":
@@ -303,6 +306,9 @@ def _value(key: str, v: Any, spec: Spec) -> Any:
         if isinstance(v, list | tuple) and v and all(isinstance(x, list | tuple) for x in v):
             return [_vector(f"{key}[{i}]", x, spec) for i, x in enumerate(v)]
         return _vector(key, v, spec)
+    if spec.kind == "knots":  # per knot, as "vec3s"; `_command` checks the shape
+        row = dataclasses.replace(spec, kind="vec3s")
+        return [_value(f"{key}[{i}]", k, row) for i, k in enumerate(_list(key, v, "knots"))]
     if spec.kind == "points":
         if not isinstance(v, list | tuple) or (not v and spec.default is None and not spec.empty):
             raise ConfigError(f"{key}: expected a non-empty list of [x, y, z] points, got {v!r}")
@@ -517,14 +523,41 @@ def _mtu_paths(c: dict, n_seg: int) -> None:
                 )
 
 
+def _per_mtu(c: dict) -> None:
+    """Check every per-MTU list (`Spec.per`) against the number of MTUs."""
+    n = len(c["mtu"]["insertions"])
+    for section, specs in SCHEMA.items():
+        for key, spec in specs.items():
+            v = c[section].get(key)
+            if spec.per == "MTU" and isinstance(v, list) and len(v) != n:
+                raise ConfigError(
+                    f"{section}.{key}: {len(v)} values for {n} MTUs (mtu.insertions); give "
+                    "one per MTU or a single value"
+                )
+
+
+def _command(c: dict, n_seg: int) -> None:
+    """Each knot of command.offsets has the shape of the path it offsets."""
+    kind = c["trajectory"]["kind"]
+    shape = offset_shape(kind, n_seg)
+    for i, knot in enumerate(c["command"]["offsets"]):
+        if np.shape(knot) != shape:
+            want = (
+                "the tip's [x, y, z]"
+                if kind in TIP_KINDS
+                else f"{n_seg} rows [x, y, z], one per joint,"
+            )
+            raise ConfigError(
+                f"command.offsets[{i}]: expected {want} for trajectory.kind = {kind!r}, "
+                f"got {knot!r}"
+            )
+
+
 def _cross_checks(c: dict) -> None:
     n_seg = _per_segment(c)
     _mtu_paths(c, n_seg)
-    kind = c["trajectory"]["kind"]
-    if c["command"]["offsets"] and kind not in TIP_KINDS:
-        raise ConfigError(
-            f"command.offsets: offsets the tip path, which trajectory.kind = {kind!r} has not"
-        )
+    _per_mtu(c)
+    _command(c, n_seg)
     sim = c["sim"]
     if sim["save_dt"] > sim["t_end"]:
         raise ConfigError(
@@ -687,7 +720,10 @@ def from_dict(raw: Mapping[str, Any]) -> Config:
             t_start=f(path["t_start"]),
         ),
         gravity=f(sim["gravity"]),
-        command=Command(f(cmd["offsets"]).reshape(-1, 3), f(sim["t_end"])),
+        command=Command(
+            f(cmd["offsets"]).reshape(-1, *offset_shape(path["kind"], len(ph["parent"]))),
+            f(sim["t_end"]),
+        ),
     )
     options = Options(
         t_end=sim["t_end"],
@@ -794,9 +830,10 @@ def dumps(config: Config, header: str = "") -> str:
         for key, value in values.items():
             spec = SCHEMA[section][key]
             unit = f" [{spec.unit}]" if spec.unit else ""
-            if spec.kind == "points" and value:  # one point per line
+            if spec.kind in ("points", "knots") and value:  # one point (knot) per line
+                item = "knot" if spec.kind == "knots" else "MTU"
                 lines.append(f"{key} = [  # {spec.doc}{unit}")
-                lines += [f"    {_toml_value(v)},  # MTU {i + 1}" for i, v in enumerate(value)]
+                lines += [f"    {_toml_value(v)},  # {item} {i + 1}" for i, v in enumerate(value)]
                 lines.append("]")
             else:
                 lines.append(f"{key} = {_toml_value(value)}  # {spec.doc}{unit}")
@@ -813,8 +850,14 @@ TRACED = tuple(
     for s, specs in SCHEMA.items()
     if s not in ("solver",)
     for k, spec in specs.items()
-    if spec.kind in ("float", "floats", "vec3", "vec3s", "points", "paths")
+    if spec.kind in ("float", "floats", "vec3", "vec3s", "points", "paths", "knots")
     and (s, k) not in (("sim", "t_end"), ("sim", "save_dt"))
+)
+
+
+# Parameters that may be one value for every MTU or one per MTU (`per_mtu`).
+PER_MTU = tuple(
+    f"{s}.{k}" for s, specs in SCHEMA.items() for k, spec in specs.items() if spec.per == "MTU"
 )
 
 
@@ -840,6 +883,11 @@ def _parse(params: Params, name: str):
     idx = tuple(int(i) for i in m["idx"].split(",")) if m["idx"] else ()
     if idx:
         shape = get(params).shape
+        if not shape and m["path"] in PER_MTU:
+            raise ConfigError(
+                f"{name}: {m['path']} is one value for every MTU; give one per MTU (a list "
+                "in the config, or --per-mtu) to index it"
+            )
         if len(idx) != len(shape) or any(i >= n for i, n in zip(idx, shape)):
             raise ConfigError(
                 f"{name}: {m['path']} has shape {tuple(shape)}; index it with "
@@ -912,6 +960,17 @@ def get_param(params: Params, path: str):
     an array leaf, 'joint.kr[0]', 'mtu.insertions[1,2]'."""
     get, idx = _parse(params, path)
     return get(params)[idx] if idx else get(params)
+
+
+def per_mtu(config: Config) -> Config:
+    """`config` with every `PER_MTU` parameter (controller.kp, controller.rd) given one
+    value per MTU, (n_mtu,): a single value repeated, a list kept. The same model; its
+    gains can then be tuned, swept and differentiated MTU by MTU."""
+    params = config.params
+    for path in PER_MTU:
+        get = _getter(path)
+        params = eqx.tree_at(get, params, jnp.broadcast_to(get(params), (params.n_mtu,)))
+    return Config(params, config.options)
 
 
 def set_param(params: Params, path: str, value) -> Params:

@@ -355,7 +355,7 @@ class Virtual(eqx.Module):
 def driven_virtual(vb: Body, vk: Kinematics, q_d, v_cmd, params: Params, q_r=None, w_d=None):
     """Rates of the virtual chain. Tip drive (eqs. 24-28), on the last segment's tip:
     q_d' = v_cmd - v_O12v, F_dv = K_d q_d + R_d q_d'. Joint drives (Sec. 11), with `q_r`
-    and the desired relative angular velocities `w_d` (n, 3) [rad/s]: q_r' = w_d -
+    and the commanded relative angular velocities `w_d` (n, 3) [rad/s]: q_r' = w_d -
     omega_rel, c = K_dr q_r + R_dr q_r' on each child, its reaction on the parent."""
     drv = params.drive
     cp = _coupling(vb, vk, params)
@@ -464,15 +464,17 @@ def evaluate(t, y: State, params: Params) -> tuple[State, Aux]:
     vb, rb = y.virtual, y.real
     vk, rk = _kinematics(vb, params), _kinematics(rb, params)
 
-    # The virtual chain driven at its tip or joints (docs/model.md Secs. 4, 11).
+    # The virtual chain driven at its tip or joints (docs/model.md Secs. 4, 11), along the
+    # commanded path: the desired path plus the optimisable offset.
     theta_d, w_d = desired_angle(t, params.path)
-    tip_d = offset = None
-    v_cmd = None
+    offset, offset_rate = command_offset(t, params.command, params.path.t_start)
+    tip_d = v_cmd = w_cmd = None
     if y.q_d is not None:
         tip_d, v_d = desired_tip(t, params.path, ph)
-        offset, offset_rate = command_offset(t, params.command, params.path.t_start)
-        v_cmd = v_d + offset_rate  # the commanded path: desired path + optimisable offset
-    virt = driven_virtual(vb, vk, y.q_d, v_cmd, params, y.q_r, w_d)
+        v_cmd = v_d + offset_rate
+    else:
+        w_cmd = w_d + offset_rate
+    virt = driven_virtual(vb, vk, y.q_d, v_cmd, params, y.q_r, w_cmd)
 
     # Tendon paths, real and virtual (docs/model.md Secs. 5, 11).
     real_t, virt_t = tendons(rb, rk, params), tendons(vb, vk, params)
@@ -493,7 +495,7 @@ def evaluate(t, y: State, params: Params) -> tuple[State, Aux]:
         drive_heat = drv.rd * dot3(virt.qd_dot, virt.qd_dot)
         drive_stored = 0.5 * drv.kd * jnp.sum(y.q_d**2)
     else:
-        p_drive = jnp.sum(virt.c_dr * w_d)
+        p_drive = jnp.sum(virt.c_dr * w_cmd)
         drive_heat = jnp.sum(drv.rr * virt.qr_dot**2)
         drive_stored = 0.5 * jnp.sum(drv.kr * y.q_r**2)
     p_mtc = f_cf * act.s_dm

@@ -590,18 +590,22 @@ def loss_curve(losses, path: Path, label: str) -> None:
     _save(fig, path, tight=True)
 
 
-def tip_paths(before, after, path: Path, kind: str) -> None:
-    """The desired tip path (joint paths: the virtual tip's) against the real tip before
-    and after tuning (plane of motion)."""
+def tip_paths(before, after, path: Path, kind: str, commanded: bool = False) -> None:
+    """The desired tip path (joint paths: the virtual tip's before tuning) against the
+    real tip before and after tuning, in the plane of motion; with `commanded` (tuned
+    command offsets) also the commanded tip, or on joint paths the virtual tip driven
+    along the commanded joint paths."""
     (i, j), view = _PLANES.get(kind, ((0, 2), "distal"))
     want = "desired path" if before.desired_tip is not None else "virtual tip path"
+    target = _target(before)
+    command = after.virtual_tip if after.command_tip is None else after.command_tip
     fig, ax = _figure((6, 5), 1)
-    ax.plot(*(_target(before)[:, [i, j]] * MM).T, ":", color="k", label=want)
+    ax.plot(*(target[:, [i, j]] * MM).T, ":", color="k", label=want)
     ax.plot(*(before.real_tip[:, [i, j]] * MM).T, "-", label="real tip, nominal")
     ax.plot(*(after.real_tip[:, [i, j]] * MM).T, "-", label="real tip, optimised")
-    if after.desired_tip is not None and np.abs(after.command_tip - after.desired_tip).max() > 0:
-        ax.plot(*(after.command_tip[:, [i, j]] * MM).T, "--", lw=1, label="optimised command")
-    rms = lambda tr: np.sqrt(np.mean(np.sum((tr.real_tip - _target(tr)) ** 2, 1))) * MM  # noqa: E731
+    if commanded:
+        ax.plot(*(command[:, [i, j]] * MM).T, "--", lw=1, label="optimised command")
+    rms = lambda tr: np.sqrt(np.mean(np.sum((tr.real_tip - target) ** 2, 1))) * MM  # noqa: E731
     ax.set(
         xlabel=f"{'XYZ'[i]}0 [mm]",
         ylabel=f"{'XYZ'[j]}0 [mm]",

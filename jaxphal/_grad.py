@@ -4,7 +4,9 @@ A set of traced parameters, named by dotted config paths ("controller.kp",
 "command.offsets", ...), is mapped to one flat vector `z`. Positive parameters live in
 log space, z = log(theta), so gains stay positive under any update; the rest (command
 offsets, signed amplitudes) are scaled, z = theta / scale, with scale the largest |theta|
-at the start or `ZERO_SCALE` (1 mm for offsets) if they all start at zero.
+at the start or `ZERO_SCALE` (1 mm for tip offsets, 1 mrad for joint offsets) if they all
+start at zero. A parameter's every entry is its own component of z: per-MTU gains
+(`jaxphal._config.per_mtu`) are tuned MTU by MTU.
 """
 
 from __future__ import annotations
@@ -26,13 +28,13 @@ from ._params import Config, Options, Params
 from ._solve import Trajectory, solve
 
 MODES = ("auto", "forward", "reverse")
-ZERO_SCALE = 1e-3  # z-units of a linear parameter that starts at 0 (e.g. 1 mm of offset)
+ZERO_SCALE = 1e-3  # z-units of a linear parameter that starts at 0 (1 mm, 1 mrad of offset)
 FORWARD_MAX_PARAMS = 4  # forward mode costs ~1 solve per parameter; reverse ~4 solves
 
 
 def rollout(params: Params, options: Options, command=None, *, mode: str = "reverse") -> Trajectory:
     """The trajectory as a differentiable function of `params` (and of an optional
-    command offset array, shape (k, 3), replacing `params.command.offsets`).
+    command offset array, shaped as `params.command.offsets`, replacing it).
 
     `mode` picks the diffrax adjoint: "reverse" (`RecursiveCheckpointAdjoint`, for
     `jax.grad`/`jax.jacrev`) or "forward" (`ForwardMode`, for `jax.jvp`/`jax.jacfwd`).
@@ -414,20 +416,42 @@ SENSITIVITY_METRICS = ("tracking_mse_mm2", "peak_force", "effort")
 _TASK_SECTIONS = ("trajectory", "command", "sim")  # not physical/controller parameters
 
 
-def sensitivity_paths() -> list[str]:
+def sensitivity_paths(params: Params) -> list[str]:
+    """The physical and controller parameters that `params` uses: every traced one but
+    the task's (trajectory, command, sim) and the drive of the other kind of path."""
     from ._config import TRACED
 
-    return [p for p in TRACED if p.split(".")[0] not in _TASK_SECTIONS]
+    kind = params.path.kind
+    out = []
+    for path in TRACED:
+        section, key = path.split(".")
+        choices = SCHEMA[section][key].choices
+        if section not in _TASK_SECTIONS and (not choices or kind in choices):
+            out.append(path)
+    return out
+
+
+def _used(params: Params, path: str) -> np.ndarray:
+    """Mask of the entries of the leaf at `path` that the model reads: all but the
+    padded via slots (rows of `mtu.via` past an MTU's `via_count`)."""
+    shape = np.shape(get_param(params, path))
+    if path != "mtu.via":
+        return np.ones(shape, bool)
+    slot = np.arange(shape[1])[None, :, None] < np.array(params.mtu.via_count)[:, None, None]
+    return np.broadcast_to(slot, shape)
 
 
 def sensitivities(config: Config, metrics: Sequence[str] = SENSITIVITY_METRICS):
     """d metric / d parameter and the elasticity d log metric / d log parameter of each
-    metric with respect to every physical and controller parameter (reverse mode: one
-    backward pass per metric). Returns (one row per parameter component, metric values)."""
+    metric with respect to every physical and controller parameter the model reads
+    (`sensitivity_paths`, padded via slots left out; per-MTU gains MTU by MTU, see
+    `jaxphal._config.per_mtu`), in reverse mode: one backward pass per metric. Returns
+    (one row per parameter component, metric values)."""
     work = Config(config.params, dataclasses.replace(config.options, energy=False))
-    paths = sensitivity_paths()
+    paths = sensitivity_paths(work.params)
     space = ParamSpace.build(work.params, paths)
     thetas = [get_param(work.params, p) for p in paths]
+    used = np.concatenate([np.ravel(_used(work.params, p)) for p in paths])
 
     def metric_vector(thetas):
         params = work.params
@@ -442,8 +466,8 @@ def sensitivities(config: Config, metrics: Sequence[str] = SENSITIVITY_METRICS):
     names = _names(space)
     flat_theta = np.concatenate([np.ravel(np.asarray(t)) for t in thetas])
     flat_jac = np.concatenate([np.asarray(j).reshape(len(metrics), -1) for j in jac], axis=1)
-    for k, name in enumerate(names):
-        row = {"parameter": name, "value": float(flat_theta[k])}
+    for k in np.nonzero(used)[0]:
+        row = {"parameter": names[k], "value": float(flat_theta[k])}
         for i, m in enumerate(metrics):
             d = float(flat_jac[i, k])
             row[f"d_{m}"] = d

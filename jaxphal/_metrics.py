@@ -30,13 +30,25 @@ def tracking_max_mm(traj: Trajectory):
 
 
 def _angle_error_deg(traj: Trajectory):
-    """Real joint displacements theta_k against the joint paths theta_d,k [deg]."""
+    """Real joint displacements theta_k against the joint paths theta_d,k [deg]; tip
+    paths have no joint paths."""
+    if traj.desired_tip is not None:
+        raise ConfigError(
+            "angle_mse_deg2, angle_rms_deg, angle_max_deg: need joint paths (trajectory.kind "
+            "joints or periodic); tip paths have none: use tip_mse_mm2"
+        )
     return jnp.degrees(traj.real_angle - traj.desired_angle)
 
 
+def angle_mse_deg2(traj: Trajectory):
+    """mean over t, joints and axes of (theta_k,real - theta_d,k)^2 [deg^2]: the real
+    joints against the joint paths (not the commanded ones)."""
+    return jnp.mean(_angle_error_deg(traj) ** 2)
+
+
 def angle_rms_deg(traj: Trajectory):
-    """RMS over t, joints and axes of theta_k,real - theta_d,k [deg] (joint paths)."""
-    return jnp.sqrt(jnp.mean(_angle_error_deg(traj) ** 2))
+    """Root of `angle_mse_deg2` [deg] (joint paths)."""
+    return jnp.sqrt(angle_mse_deg2(traj))
 
 
 def angle_max_deg(traj: Trajectory):
@@ -55,7 +67,8 @@ def _tip_error_mm(traj: Trajectory):
 
 
 def tip_mse_mm2(traj: Trajectory):
-    """mean_t |r_tip,real - r_tip,desired|^2 [mm^2]: the real tip against the commanded path."""
+    """mean_t |r_tip,real - r_tip,desired|^2 [mm^2]: the real tip against the desired path
+    (not the commanded one)."""
     return jnp.mean(jnp.sum(_tip_error_mm(traj) ** 2, axis=-1))
 
 
@@ -119,6 +132,7 @@ def energy_residual(traj: Trajectory):
 LOSSES = {
     "tracking_mse_mm2": tracking_mse_mm2,
     "tip_mse_mm2": tip_mse_mm2,
+    "angle_mse_deg2": angle_mse_deg2,
     "effort": effort,
     "active_effort": active_effort,
     "peak_force": peak_tendon_force,

@@ -106,10 +106,11 @@ class Drive(eqx.Module):
 
 
 class Controller(eqx.Module):
-    """Virtual muscle-tendon controller, eq. 17: F_CF = max(0, K_P e + R_D de/dt + F_PT)."""
+    """Virtual muscle-tendon controllers, eq. 17: F_CF,i = max(0, K_P,i e_i + R_D,i de_i/dt +
+    F_PT); a gain is one value for every MTU (a scalar) or one per MTU, (n_mtu,)."""
 
-    kp: Scalar  # K_P [N/m]
-    rd: Scalar  # R_D [N s/m]
+    kp: Float[Array, "*n_mtu"]  # K_P [N/m]
+    rd: Float[Array, "*n_mtu"]  # R_D [N s/m]
     pretension: Scalar  # F_PT [N]
 
 
@@ -162,13 +163,14 @@ class Path(eqx.Module):
 
 
 class Command(eqx.Module):
-    """A time-varying offset added to the commanded tip path (trajectory optimisation).
+    """A time-varying offset added to the commanded path (trajectory optimisation).
 
-    `offsets[k]` is the offset [m] at knot k; knots sit at uniform times from the
-    motion's start `t_start` (offset 0) to t_end. Zero knots: no offset.
+    `offsets[k]` is the offset at knot k: of the tip [m], (k, 3), on tip paths; of every
+    joint's angles [rad], body axes, (k, N, 3), on joint paths. Knots sit at uniform
+    times from the motion's start `t_start` (offset 0) to t_end. Zero knots: no offset.
     """
 
-    offsets: Float[Array, "k 3"]
+    offsets: Float[Array, "k *n 3"]
     t_end: Scalar  # [s] time of the last knot (the config's sim.t_end)
 
 

@@ -73,17 +73,24 @@ def desired_tip(t, path: Path, phalange: Phalange) -> tuple[Float[Array, 3], Flo
     return pos, vel
 
 
+def offset_shape(kind: str, n_segment: int) -> tuple[int, ...]:
+    """Shape of one knot of `Command.offsets`: the tip's (3,) on tip paths, (N, 3), one
+    per joint and body axis, on joint paths."""
+    return (3,) if kind in TIP_KINDS else (n_segment, 3)
+
+
 def command_offset(t, command: Command, t_start):
-    """Offset [m] and its rate [m/s] of the commanded tip path at time t.
+    """Offset of the commanded path at time t and its rate, shaped as one knot: of the
+    tip [m], [m/s] (tip paths) or of the joint angles [rad], [rad/s] (joint paths).
 
     C1 cubic Hermite (Catmull-Rom) through (t_start, 0), (t_1, offsets[0]), ...,
     (t_end, offsets[-1]) at uniform knots; zero before t_start, held after t_end.
     """
-    k = command.offsets.shape[0]
+    k, shape = command.offsets.shape[0], command.offsets.shape[1:]
     if k == 0:
-        return jnp.zeros(3), jnp.zeros(3)
+        return jnp.zeros(shape), jnp.zeros(shape)
     t_end = command.t_end
-    values = jnp.concatenate([jnp.zeros((1, 3)), command.offsets])  # (k + 1, 3)
+    values = jnp.concatenate([jnp.zeros((1, *shape)), command.offsets])  # (k + 1, *shape)
     h = (t_end - t_start) / k
     # Catmull-Rom tangents, zero at the start, one-sided at the end.
     ext = jnp.concatenate([values[:1], values, values[-1:]])

@@ -58,8 +58,8 @@ class RefParams:
     kdr: np.ndarray  # (N, 3) joint drive stiffness (joint kinds)
     rdr: np.ndarray  # (N, 3) joint drive damping (joint kinds)
     # controller
-    kp: float
-    rdc: float
+    kp: np.ndarray  # (n,) per MTU
+    rdc: np.ndarray  # (n,) per MTU
     fpt: float
     # MTUs
     kse: float
@@ -112,6 +112,7 @@ def _per_segment(value, N, name):
 
 
 def _scalars(value, N, name):
+    """A float or N floats -> (N,) float array."""
     a = np.asarray(value, dtype=float)
     if a.ndim == 0:
         return np.full(N, float(a))
@@ -194,8 +195,8 @@ def params_from_dict(cfg: dict) -> RefParams:
         rdrive=float(dr.get("rd", 0.0)) if joint_kind else float(dr["rd"]),
         kdr=_per_segment(dr["kr"], N, "drive.kr") if joint_kind else zeros,
         rdr=_per_segment(dr["rr"], N, "drive.rr") if joint_kind else zeros,
-        kp=ct["kp"],
-        rdc=ct["rd"],
+        kp=_scalars(ct["kp"], n, "controller.kp"),
+        rdc=_scalars(ct["rd"], n, "controller.rd"),
         fpt=ct["pretension"],
         kse=mu["kse"],
         rde=mu["rde"],
@@ -570,7 +571,7 @@ class Model:
                 arm=q[-1][2],  # insertion's arm about its segment's C
                 sp=sp,
                 eps_dot=edot,
-                f_cf=np.maximum(0.0, P.kp * eps[i] + P.rdc * edot + P.fpt),
+                f_cf=np.maximum(0.0, P.kp[i] * eps[i] + P.rdc[i] * edot + P.fpt),
                 f_se=Fse,
                 f_pe=Fpe,
                 qpe_dot=(Fse - Fpe) / P.rde,

@@ -4,6 +4,7 @@ one-line errors for bad chain input."""
 
 from __future__ import annotations
 
+import csv
 import functools
 import json
 
@@ -17,8 +18,10 @@ import jaxphal as jp
 from conftest import FIGURE_FILES, config_path, one_line_error
 from jaxphal import _metrics as m
 from jaxphal._cli import main
-from jaxphal._config import ConfigError
+from jaxphal._config import ConfigError, per_mtu, read_toml
+from jaxphal._dynamics import evaluate
 from jaxphal._figures import sweep_figures
+from jaxphal._grad import _used, sensitivity_paths
 
 FINGER = config_path("finger")
 ENERGY_RTOL = 1e-5  # energy balance closure, relative to the work put in
@@ -93,6 +96,13 @@ def test_tip_loss_on_joint_paths_is_refused_in_one_line(capsys, tmp_path):
     one_line_error(capsys.readouterr().err, "tip_mse_mm2, tip_max_mm: need a tip path")
 
 
+def test_angle_loss_on_tip_paths_is_refused_in_one_line(capsys, tmp_path):
+    argv = ["tune", "flexion_fast", "--wrt", "controller.kp", "--loss", "angle_mse_deg2"]
+    argv += ["--steps", "1", "--out", str(tmp_path), "-q", "--set", "sim.t_end=0.1"]
+    assert main(argv) == 2
+    one_line_error(capsys.readouterr().err, "angle_mse_deg2, angle_rms_deg, angle_max_deg: need")
+
+
 def test_finger_rotations_stay_orthonormal():
     rot = finger().real_rot
     err = np.abs(np.einsum("tkji,tkjl->tkil", rot, rot) - np.eye(3)).max()
@@ -106,6 +116,183 @@ def test_grasp_shortens_the_flexors_and_lengthens_the_extensors():
     hold = np.searchsorted(traj.t, 20.0)
     change = traj.tendon_length[hold] - traj.tendon_length[0]
     assert (change[:2] < -1e-3).all() and (change[2:4] > 1e-3).all()
+
+
+# ------------------------------------------------------------------ per-MTU gains
+# Per-MTU gains and joint command offsets are checked on the vector field at states of
+# the shipped grasp (`finger()`, which the tests above solve anyway): a finger solve of
+# new parameter shapes compiles for ~20 s, the field for ~2 s. The whole trajectories:
+# `test_per_mtu_gains_and_joint_offsets_over_a_grasp` (slow).
+UNIFORM = {"controller.kp": [6700.0] * 6, "controller.rd": [20.0] * 6}  # the shipped gains
+ZERO_KNOTS = {"command.offsets": np.zeros((3, 3, 3)).tolist()}  # (knots, joints, axes)
+# Before the knots (10-30 s), closing, holding, opening, at rest again.
+GRASP_TIMES = (5.0, 12.0, 17.0, 22.0, 29.0)
+
+
+@functools.cache
+def _field():
+    """`evaluate` over a batch of times and states, jitted."""
+    return jax.jit(jax.vmap(evaluate, in_axes=(0, 0, None)))
+
+
+def _on_the_grasp(config):
+    """(times, states, (state derivative, derived quantities)) of `config` at the shipped
+    grasp's saved states nearest GRASP_TIMES."""
+    traj = finger()
+    i = np.searchsorted(traj.t, GRASP_TIMES)
+    ts, ys = traj.t[i], jax.tree.map(lambda x: x[i], traj.state)
+    return ts, ys, jax.tree.map(np.asarray, _field()(ts, ys, config.params))
+
+
+def _identical(a, b) -> bool:
+    """Same tree, every leaf equal bit for bit."""
+    return jax.tree.structure(a) == jax.tree.structure(b) and all(
+        np.array_equal(x, y) for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b))
+    )
+
+
+def test_equal_per_mtu_gains_are_the_scalar_gains():
+    """K_P and R_D given once per MTU, all equal to the shipped values, are the same
+    model: the state derivative and every derived quantity bit for bit."""
+    base, per = jp.load_config(FINGER), jp.load_config(FINGER, UNIFORM)
+    assert per.params.controller.kp.shape == per.params.controller.rd.shape == (6,)
+    assert _identical(_on_the_grasp(base)[2], _on_the_grasp(per)[2])
+    assert _identical(per_mtu(base).params, per.params)
+
+
+def test_each_mtc_uses_its_own_gains():
+    """F_CF,i = max(0, K_P,i eps_i + R_D,i eps_i' + F_PT) with MTU i's own gains (eq. 17)."""
+    kp, rd = np.linspace(1e3, 6e3, 6), np.linspace(5.0, 30.0, 6)
+    config = jp.load_config(FINGER, {"controller.kp": kp.tolist(), "controller.rd": rd.tolist()})
+    _, ys, (_, aux) = _on_the_grasp(config)
+    want = np.maximum(kp * ys.mtu.eps + rd * aux.eps_dot + 0.005, 0.0)
+    assert np.ptp(want, axis=1).min() > 0  # the MTUs' forces differ
+    np.testing.assert_allclose(aux.f_cf, want, rtol=1e-13, atol=0)
+
+
+def test_zero_joint_command_offsets_are_no_offsets():
+    """Zero knots command the joint paths themselves. The offset's rate is 0 exactly,
+    but the compiled field may round q_r' = (omega_d + 0) - omega_rel once more than
+    omega_d - omega_rel, which it fuses where there is no offset to add (measured 2e-17
+    rad/s, 0.2 ulp of omega_d): every quantity agrees to within one rounding of omega_d,
+    relative to q_r' (a 1e-5 part of omega_d) and twice that for the drive heat R q_r'^2."""
+    base, zero = jp.load_config(FINGER), jp.load_config(FINGER, ZERO_KNOTS)
+    assert zero.params.command.offsets.shape == (3, 3, 3)
+    ts, _, want = _on_the_grasp(base)
+    got = _on_the_grasp(zero)[2]
+    omega_d = jax.vmap(lambda t: jp.desired_angle(t, base.params.path)[1])(ts)
+    rel = 2 * np.spacing(np.abs(omega_d).max()) / np.abs(want[0].q_r).max()
+    assert jax.tree.structure(got) == jax.tree.structure(want)
+    for x, y in zip(jax.tree.leaves(got), jax.tree.leaves(want)):
+        assert np.abs(x - y).max() <= rel * np.abs(y).max()
+
+
+def _offset_rate(t, offsets, t0, t1):
+    """d/dt of the commanded joint paths' offset (docs/model.md Secs. 4, 11), by SciPy:
+    the cubic Hermite curve through (t0, 0) and the knots, uniform from t0 to t1, with
+    Catmull-Rom slopes (zero at t0, central inside, one-sided at t1); 0 outside (t0, t1)."""
+    from scipy.interpolate import CubicHermiteSpline
+
+    values = np.concatenate([np.zeros((1, *offsets.shape[1:])), offsets])
+    knots = np.linspace(t0, t1, len(values))
+    slopes = np.gradient(values, knots, axis=0)
+    slopes[0] = 0.0
+    rate = CubicHermiteSpline(knots, values, slopes, axis=0).derivative()(t)
+    return np.where(((t > t0) & (t < t1))[:, None, None], rate, 0.0)
+
+
+def test_joint_command_offsets_add_their_rate_to_the_joint_drives():
+    """q_r' = omega_d + o' - omega_rel: the offset's rate o' on every joint drive, and
+    the joint paths (the task) unchanged."""
+    offsets = np.linspace(-0.2, 0.2, 27).reshape(3, 3, 3) ** 3  # rad
+    base = jp.load_config(FINGER)
+    ts, _, (dy0, aux0) = _on_the_grasp(base)
+    _, _, (dy, aux) = _on_the_grasp(jp.load_config(FINGER, {"command.offsets": offsets.tolist()}))
+    want = _offset_rate(ts, offsets, 10.0, 30.0)
+    assert np.abs(want[1:-1]).min() > 0 and np.abs(want[0]).max() == 0
+    np.testing.assert_allclose(dy.q_r - dy0.q_r, want, rtol=1e-9, atol=1e-15)
+    np.testing.assert_array_equal(aux.desired_angle, aux0.desired_angle)
+
+
+# The finger held straight (no joint path) for 1.2 s; three knots of joint offsets
+# (0.1-1.2 s) move it and hold their last value from 0.83 s on. (A grasp closed in
+# 0.3 s instead makes the real finger fall away from the virtual one: its trajectories
+# part at the first rounding difference.)
+QUICK_GRASP = {
+    "trajectory.t_start": 0.1,
+    "trajectory.angles": [0.0, 0.0, 0.0],
+    "sim.t_end": 1.2,
+    "sim.save_dt": 0.01,
+}
+# The held offset [rad]: MCP abduction and flexion, PIP and DIP flexion (free axes) and
+# the MCP's long axis (constrained: K_r = 100 N m/rad against K_dr = 2 N m/rad).
+HELD = np.array([[0.05, 0.02, 0.1], [0.0, 0.0, 0.15], [0.0, 0.0, -0.05]])
+
+
+@pytest.mark.slow
+def test_per_mtu_gains_and_joint_offsets_over_a_grasp():
+    """The whole trajectories (the fast tests above check the field; ~1 min here, three
+    finger compiles): equal per-MTU gains and zero joint offsets give the uncommanded
+    run to within the solver's tolerance (rtol 1e-6 of each output's scale: the field
+    is the same bit for bit at the grasp's states, but the compiled solves round their
+    Jacobians and steps apart, 1.8e-9 m on the COM for the gains, measured 2026-12-17),
+    and a held joint offset shifts the virtual finger at rest by the static balance of
+    each axis, K_dr (o - theta) = K_r theta, independently of the code."""
+    solve = lambda extra: jax.tree_util.tree_map(  # noqa: E731
+        np.asarray, jp.simulate(jp.load_config(FINGER, {**QUICK_GRASP, **extra}))
+    )
+    base = solve({})
+    for extra in (UNIFORM, ZERO_KNOTS):
+        other = solve(extra)
+        for name in ("real_com", "virtual_com"):
+            x, y = getattr(other, name), getattr(base, name)
+            np.testing.assert_allclose(x, y, rtol=0, atol=1e-6 * np.abs(y).max(), err_msg=name)
+    held = solve({"command.offsets": [HELD.tolist()] * 3})
+    cfg = jp.load_config(FINGER)
+    k_dr, k_r = np.asarray(cfg.params.drive.kr), np.asarray(cfg.params.joint.kr)
+    want = HELD * k_dr / (k_dr + k_r)
+    np.testing.assert_allclose(held.virtual_angle[-1] - base.virtual_angle[-1], want, atol=1e-6)
+    # The real finger follows the virtual one there.
+    assert np.abs(held.real_angle[-1] - held.virtual_angle[-1]).max() < np.radians(ANGLE_DEG)
+
+
+@pytest.mark.slow
+def test_tune_finger_per_mtu_gains_and_joint_offsets_via_the_cli(tmp_path):
+    """`jaxphal tune finger --per-mtu --wrt controller.kp,command.offsets --knots 2` on
+    the first 20 ms with the motion from t = 0 (~3 min: the gradient, the normalisers
+    and the figure's solves compile): one column per MTU's gain and per knot, joint and
+    axis; one Adam step moves each; best.toml loads back with both shapes."""
+    out = tmp_path / "tune"
+    argv = ["tune", "finger", "--wrt", "controller.kp,command.offsets", "--per-mtu"]
+    argv += ["--knots", "2", "--loss", "angle_mse_deg2=1,active_effort=1", "--steps", "2"]
+    argv += ["--lr", "0.1", "--out", str(out), "-q"]
+    for key, value in (("trajectory.t_start", 0.0), ("sim.t_end", 0.02), ("sim.save_dt", 0.005)):
+        argv += ["--set", f"{key}={value}"]
+    assert main(argv) == 0
+    with open(out / "history.csv", newline="") as f:
+        rows = list(csv.DictReader(f))
+    gains = [f"controller.kp[{i}]" for i in range(6)]
+    knots = [f"command.offsets[{k},{j},{a}]" for k in range(2) for j in range(3) for a in range(3)]
+    assert len(rows) == 2 and set(gains + knots) <= set(rows[0])
+    assert all(float(rows[0][c]) == 6700.0 for c in gains)
+    assert all(float(rows[0][c]) == 0.0 for c in knots)  # --knots starts from zeros
+    assert all(float(rows[1][c]) != float(rows[0][c]) for c in gains + knots)
+    best = jp.load_config(out / "best.toml").params
+    assert best.controller.kp.shape == (6,) and best.command.offsets.shape == (2, 3, 3)
+
+
+def test_sensitivities_cover_what_the_finger_reads():
+    """Moment arms (origins, via points, insertions), tendon stiffness, gains and the
+    joint drives are in; the tip drive the joint paths do not use, the task's values
+    and the padded via slots (MTUs with two via points of the four slots) are not."""
+    params = jp.load_config(FINGER).params
+    paths = set(sensitivity_paths(params))
+    used = {"mtu.origins", "mtu.via", "mtu.insertions", "mtu.kse", "drive.kr", "drive.rr"}
+    assert used | {"controller.kp", "controller.rd", "joint.kr"} <= paths
+    assert not paths & {"drive.kd", "drive.rd", "command.offsets", "trajectory.angles"}
+    counts = [len(v) for v in read_toml(FINGER)["mtu"]["via"]]  # the file's own lists
+    assert counts == [4, 2, 4, 2, 4, 4]
+    assert _used(params, "mtu.via").sum() == 3 * sum(counts)
 
 
 def _chain_without_mtus(n: int, g: float = -9.81):
@@ -242,7 +429,23 @@ BAD = [
         {"mtu.origins": [[-0.008, -0.01, 0.0]] * 5},
         "mtu.insertions, mtu.origins: 6 insertions for 5 origins",
     ),
-    ({"command.offsets": [[0.0, 0.0, 0.001]]}, "command.offsets: offsets the tip path"),
+    (
+        {"command.offsets": [[0.0, 0.0, 0.001]]},
+        "command.offsets[0]: expected 3 rows [x, y, z], one per joint, for trajectory.kind",
+    ),
+    (
+        {"command.offsets": [[[0.0, 0.0, 0.1]] * 3, [[0.0, 0.0, 0.1]] * 2]},
+        "command.offsets[1]: expected 3 rows [x, y, z], one per joint",
+    ),
+    (
+        {"command.offsets": [[[0.0, 0.0, 0.1]] * 2 + [[0.0, float("nan"), 0.0]]]},
+        "command.offsets[0][2][1]: must be finite, got nan",
+    ),
+    ({"controller.kp": [6700.0] * 5}, "controller.kp: 5 values for 6 MTUs"),
+    ({"controller.rd": [20.0] * 7}, "controller.rd: 7 values for 6 MTUs"),
+    ({"controller.kp": [6700.0] * 5 + [-1.0]}, "controller.kp[5]: must be >= 0, got -1.0"),
+    ({"controller.rd": [20.0] * 5 + [float("inf")]}, "controller.rd[5]: must be finite, got inf"),
+    ({"controller.kp": []}, "controller.kp: expected a number or one number per MTU, got []"),
 ]
 
 

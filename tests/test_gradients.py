@@ -15,7 +15,8 @@ import jaxphal as jp
 from conftest import config_path
 from jaxphal import _metrics
 from jaxphal._cli import main
-from jaxphal._grad import Objective, rollout, sensitivities, tune, value_and_grad
+from jaxphal._config import per_mtu
+from jaxphal._grad import Objective, ParamSpace, rollout, sensitivities, tune, value_and_grad
 from jaxphal._solve import _Newton, _VeryChord
 
 GRAD_RTOL = 1e-3  # AD vs central FD, relative
@@ -32,43 +33,55 @@ TIGHT = {
 }
 
 
-def _log_gain_loss(case, extra=()):
+GAINS = ("controller.kp", "controller.rd")
+
+
+def _loss(case, extra=(), wrt=GAINS, per_mtu_gains=False, metric="tracking_mse_mm2"):
+    """The tight-tolerance `metric` as a function loss(z, mode) of the optimisation
+    vector z of the parameters `wrt` (`ParamSpace`: log gains, scaled offsets), and the
+    z of the config (`extra`: more config overrides, as (key, value) pairs)."""
     cfg = jp.load_config(config_path(case), {**TIGHT, **dict(extra)})
+    if per_mtu_gains:
+        cfg = per_mtu(cfg)
+    space = ParamSpace.build(cfg.params, wrt)
 
-    def loss(log_gains, mode):
-        kp, rd = jnp.exp(log_gains)
-        p = jp.set_param(jp.set_param(cfg.params, "controller.kp", kp), "controller.rd", rd)
-        return _metrics.tracking_mse_mm2(rollout(p, cfg.options, mode=mode))
+    def loss(z, mode):
+        traj = rollout(space.apply(cfg.params, z), cfg.options, mode=mode)
+        return _metrics.LOSSES[metric](traj)
 
-    return loss
+    return loss, space.to_z(cfg.params)
 
 
 @functools.cache
-def _tight_fns(case, extra=()):
-    """The tight-tolerance loss of log(K_P, R_D) and its forward-mode gradient, jitted
-    (`extra`: more config overrides, as (key, value) pairs)."""
-    loss = _log_gain_loss(case, extra)
+def _tight_fns(case, extra=(), **kw):
+    """`_loss` and its forward-mode gradient, jitted."""
+    loss, _ = _loss(case, extra, **kw)
     return jax.jit(lambda z: loss(z, "forward")), jax.jit(jax.jacfwd(lambda z: loss(z, "forward")))
 
 
-def _check_against_fd(case, points, extra=(), h=1e-3):
-    """AD against central differences with relative step `h` in each gain."""
-    f, g = _tight_fns(case, extra)
-    for kp, rd in points:
-        z = jnp.log(jnp.array([kp, rd]))
+def _check_against_fd(case, zs, extra=(), h=1e-3, **kw):
+    """AD against central differences with step `h` in each component of z (relative:
+    log gains), at each z of `zs`."""
+    f, g = _tight_fns(case, extra, **kw)
+    for z in zs:
         ad = np.asarray(g(z))
-        fd = np.array([(f(z + e) - f(z - e)) / (2 * h) for e in h * jnp.eye(2)])
+        fd = np.array([(f(z + e) - f(z - e)) / (2 * h) for e in h * jnp.eye(len(z))])
         assert np.isfinite(ad).all() and np.isfinite(fd).all()
         scale = np.abs(fd).max()
-        assert np.abs(ad - fd).max() <= GRAD_RTOL * scale, (case, kp, rd, ad, fd)
+        assert np.abs(ad - fd).max() <= GRAD_RTOL * scale, (case, z, ad, fd)
         for i in np.nonzero(np.abs(fd) >= RESOLVABLE * scale)[0]:
-            assert abs(ad[i] - fd[i]) <= GRAD_RTOL * abs(fd[i]), (case, kp, rd, i, ad, fd)
+            assert abs(ad[i] - fd[i]) <= GRAD_RTOL * abs(fd[i]), (case, z, i, ad, fd)
+
+
+def _log_gains(points):
+    """z = log(K_P, R_D) of each (K_P, R_D)."""
+    return [jnp.log(jnp.array(p, dtype=float)) for p in points]
 
 
 @pytest.mark.parametrize("case", ["flexion", "adduction", "circumduction"])
 def test_gain_gradients_match_finite_differences_at_reference(case):
     cfg = jp.load_config(config_path(case))
-    _check_against_fd(case, [(float(cfg.params.controller.kp), float(cfg.params.controller.rd))])
+    _check_against_fd(case, _log_gains([(cfg.params.controller.kp, cfg.params.controller.rd)]))
 
 
 @pytest.mark.slow
@@ -85,7 +98,7 @@ def test_gain_gradients_match_finite_differences_at_reference(case):
     ],
 )
 def test_gain_gradients_match_finite_differences_across_gains(case, points):
-    _check_against_fd(case, points)
+    _check_against_fd(case, _log_gains(points))
 
 
 # The finger's first 20 ms, the onset of the pre-tension: at rtol 1e-10 a forward-mode
@@ -102,11 +115,63 @@ FINGER_FD_STEP = 1e-2
 def test_finger_gain_gradients_match_finite_differences_in_both_modes():
     """Forward mode against central differences, reverse mode against forward, on the
     chain (docs/model.md Sec. 11), at the tight tolerances of the phalange's checks."""
-    _check_against_fd("finger", [(6700.0, 20.0)], FINGER_ONSET, h=FINGER_FD_STEP)
-    _, forward = _tight_fns("finger", FINGER_ONSET)
-    reverse = jax.jit(jax.grad(lambda z: _log_gain_loss("finger", FINGER_ONSET)(z, "reverse")))
-    z = jnp.log(jnp.array([6700.0, 20.0]))
+    _check_both_modes("finger", FINGER_ONSET, _log_gains([(6700.0, 20.0)])[0])
+
+
+def _check_both_modes(case, extra, z, **kw):
+    """Forward mode against central differences (step `FINGER_FD_STEP` in z), reverse
+    mode against forward, at z."""
+    _check_against_fd(case, [z], extra, h=FINGER_FD_STEP, **kw)
+    _, forward = _tight_fns(case, extra, **kw)
+    loss, _ = _loss(case, extra, **kw)
+    reverse = jax.jit(jax.grad(lambda z: loss(z, "reverse")))
     np.testing.assert_allclose(reverse(z), forward(z), rtol=1e-7)
+
+
+# Per MTU, each gain's share of the gradient is a sixth of the shared gain's, and at
+# rtol 1e-10 forward mode is 9e-4 off the finite differences on it (d/dz along a
+# random direction of the six log K_P: FD at steps 1e-2 to 4e-2, and a fourth-order
+# stencil, agree within 1.5e-4 and do not move at rtol 1e-11, where forward mode comes
+# to 1.6e-4 of them; measured 2026-12-17): the AD error of the adaptive solve, which
+# shrinks with its tolerance. Hence rtol 1e-11 for the per-MTU checks. At rtol 1e-11
+# the six K_P agree within 3.6e-4 (2026-12-17), but the six R_D do not: d/d log R_D of
+# the EDC (2% of the gradient's largest component) is 5% off FD at rtol 1e-10 and 7.6%
+# at 1e-11, moving away as the tolerance tightens (FD steady), so the R_D are left out
+# until that is understood (a kink of max(0, .) in F_CF or F_SE near that MTU's onset
+# is the suspect).
+FINGER_TIGHTER = (
+    *FINGER_ONSET,
+    ("solver.rtol", 1e-11),
+    ("solver.atol", 1e-14),
+    ("solver.max_steps", 400_000),
+)
+# With the motion from t = 0, one knot of joint offsets [rad] at 20 ms, 1 mrad on every
+# joint and axis (z = offsets / 1 mrad: a z step of 1e-2 is 1e-5 rad).
+FINGER_COMMANDED = (
+    *FINGER_TIGHTER,
+    ("trajectory.t_start", 0.0),
+    ("command.offsets", ((((1e-3,) * 3,) * 3),)),
+)
+
+
+@pytest.mark.slow
+def test_finger_per_mtu_gain_gradients_match_finite_differences_in_both_modes():
+    """d tracking_mse_mm2 / d log K_P,i for each of the six MTUs at the shipped gains,
+    both modes (as above; ~25 min at rtol 1e-11)."""
+    kw = {"wrt": ("controller.kp",), "per_mtu_gains": True}
+    _, z = _loss("finger", FINGER_TIGHTER, **kw)
+    assert z.shape == (6,)
+    _check_both_modes("finger", FINGER_TIGHTER, z, **kw)
+
+
+@pytest.mark.slow
+def test_finger_joint_offset_gradients_match_finite_differences_in_both_modes():
+    """d angle_mse_deg2 (the real joints against the joint paths) / d offset for one
+    knot of joint command offsets (3 joints x 3 axes), both modes (as above)."""
+    kw = {"wrt": ("command.offsets",), "metric": "angle_mse_deg2"}
+    _, z = _loss("finger", FINGER_COMMANDED, **kw)
+    assert z.shape == (9,)
+    _check_both_modes("finger", FINGER_COMMANDED, z, **kw)
 
 
 def _toy_root(finder, a):

@@ -57,6 +57,11 @@ BAD = [
     ),
     ({"mtu.insertions": [[0.0, 0.041, 0.0]] + _INSERTIONS[1:]}, "mtu.insertions[0]: "),
     ({"mtu.insertions": [[0.0, -0.001, 0.0]] + _INSERTIONS[1:]}, "mtu.insertions[0]: "),
+    (  # a joint path's knot (one [x, y, z] per joint) on a tip path
+        {"command.offsets": [[[0.0, 0.0, 0.0]]]},
+        "command.offsets[0]: expected the tip's [x, y, z] for trajectory.kind = 'flexion'",
+    ),
+    ({"controller.rd": [5.0, 5.0, 5.0]}, "controller.rd: 3 values for 4 MTUs (mtu.insertions)"),
 ]
 
 
@@ -149,6 +154,7 @@ SET_BAD = [
     ("joint.kr", [1.0, -2.0, 0.0], "joint.kr[1]: must be >= 0, got -2.0"),
     ("mtu.insertions[1,2]", np.inf, "mtu.insertions[1,2]: must be finite, got inf"),
     ("controller.kp", "fast", "controller.kp: expected a number"),
+    ("controller.kp[2]", 1.0, "controller.kp[2]: controller.kp is one value for every MTU"),
 ]
 
 
@@ -221,4 +227,14 @@ def test_sweep_cli_refuses_bad_grid_value_before_compiling(
     code = main([*argv, "--out", str(out), "-q", "--no-figures"])
     assert code == 2
     _one_line(capsys.readouterr().err, message)
+    assert not out.exists()
+
+
+def test_sweep_cli_checks_a_per_mtu_gain_before_compiling(capsys, tmp_path, no_compile):
+    """With --per-mtu a grid may index one MTU's gain, and its values get the gain's check."""
+    out = tmp_path / "o"
+    argv = ["sweep", "flexion_fast", "--set", "sim.t_end=1.0", "--per-mtu"]
+    code = main([*argv, "--grid", "controller.kp[2]=-1,1", "--out", str(out), "-q"])
+    assert code == 2
+    _one_line(capsys.readouterr().err, "controller.kp[2]: must be >= 0, got -1.0")
     assert not out.exists()
