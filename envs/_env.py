@@ -368,7 +368,7 @@ class PhalangeEnv:
         return error * 1e3, {"tip_error_mm": error * 1e3}
 
     def desired_tip(self, task, t, params: EnvParams) -> Float[Array, 3]:
-        """Where the reward wants the (last segment's) tip at time t [s] [m], {0}."""
+        """The tip position [m] in {0} the reward asks for at time t (last segment's tip)."""
         return tasks.desired(task, t, params.physics.phalange.length)[0]
 
     def divergence(self, state: EnvState, params: EnvParams) -> Int[Array, ""]:

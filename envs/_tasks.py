@@ -25,7 +25,7 @@ from jaxtyping import Array, Float, Int
 from jaxphal import Path, Phalange, desired_angle, desired_tip
 
 FLEXION, ADDUCTION, CIRCUMDUCTION, REACH = 0, 1, 2, 3
-# The rest-to-rest motions' timing ranges, uniform [lo, hi] [s] (phalange and finger).
+# The rest-to-rest motions' timing ranges [s], uniform in [lo, hi] (phalange and finger).
 TIMING = dict(t_start=(0.3, 1.0), rise=(0.8, 1.5), dwell=(0.5, 1.5), fall=(0.8, 1.5))
 KIND_NAMES = ("flexion", "adduction", "circumduction", "reach")
 _FLEXION_DIR = (-1.0, 0.0, 0.0)
