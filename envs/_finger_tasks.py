@@ -25,6 +25,8 @@ from jaxtyping import Array, Float, Int
 
 from jaxphal import Path, Phalange, desired_angle
 
+from ._tasks import TimingRanges
+
 GRASP, TAP, CIRCUMDUCTION, POSE, REACH = 0, 1, 2, 3, 4
 KIND_NAMES = ("grasp", "tap", "circumduction", "pose", "reach")
 TRACK_CONFIGS = ("finger", "finger_tap", "finger_circumduction")  # the shipped motions
@@ -109,7 +111,7 @@ def posture_tip(angles: Float[Array, "N 3"], phalange: Phalange) -> Float[Array,
     return tips[-1]
 
 
-class FingerRanges(eqx.Module):
+class FingerRanges(TimingRanges):
     """Per-episode randomisation of the finger tasks (uniform in [lo, hi]; SI units).
 
     `low`/`high` bound the drawn postures (pose, reach) per joint and body axis; the
@@ -122,10 +124,6 @@ class FingerRanges(eqx.Module):
     tap: Float[Array, "N 3"]  # tap amplitudes A at scale 1 [rad]
     circle: Float[Array, "N 3"]  # circumduction amplitudes A at scale 1 [rad]
     scale: Float[Array, 2]
-    t_start: Float[Array, 2]  # [s]
-    rise: Float[Array, 2]  # [s]
-    dwell: Float[Array, 2]  # [s]
-    fall: Float[Array, 2]  # [s]
     tap_frequency: Float[Array, 2]  # [Hz]
     circle_frequency: Float[Array, 2]  # [Hz]
 

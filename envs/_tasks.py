@@ -99,15 +99,20 @@ def desired(task: Task, t, length):
     return jnp.where(is_reach, target[0], pos), jnp.where(is_reach, 0.0, vel)
 
 
-class TrackRanges(eqx.Module):
-    """Per-episode randomisation of `PhalangeTrack` (uniform in [lo, hi]; SI units)."""
+class TimingRanges(eqx.Module):
+    """Ranges of a rest-to-rest motion's timing (uniform in [lo, hi]; `TIMING`)."""
 
-    kind_probs: Float[Array, 3]  # P(flexion), P(adduction), P(circumduction)
-    amplitude: Float[Array, 2]  # [rad]
     t_start: Float[Array, 2]  # [s]
     rise: Float[Array, 2]  # [s]
     dwell: Float[Array, 2]  # [s]
     fall: Float[Array, 2]  # [s]
+
+
+class TrackRanges(TimingRanges):
+    """Per-episode randomisation of `PhalangeTrack` (uniform in [lo, hi]; SI units)."""
+
+    kind_probs: Float[Array, 3]  # P(flexion), P(adduction), P(circumduction)
+    amplitude: Float[Array, 2]  # [rad]
     radius: Float[Array, 2]  # [m]
     rpm: Float[Array, 2]  # [rev/min]
 
