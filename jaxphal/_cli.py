@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import json
 import os
 import sys
 import time
@@ -540,31 +541,42 @@ def cmd_evaluate(args) -> int:
 
     if args.episodes <= 0:
         raise CLIError(f"--episodes: must be > 0, got {args.episodes}")
-    agents, meta = {}, None
-    if args.checkpoint:
-        path = Path(args.checkpoint)
+    models, metas, training = [], [], {}
+    for path in map(Path, args.checkpoint or ()):
         if not path.is_file() or not path.with_suffix(".json").is_file():
             raise CLIError(f"--checkpoint: {path} (and {path.with_suffix('.json').name}) not found")
         try:
             model, meta = _agent.load(path)
         except Exception as e:  # noqa: BLE001  (a corrupt or foreign file)
             raise CLIError(f"--checkpoint: {path}: cannot load ({type(e).__name__}: {e})") from None
-        agents["ppo"] = _agent.as_policy(model)
-    name = args.env or (meta["ppo"]["env"] if meta else None)
+        if metas and meta["ppo"]["env"] != metas[0]["ppo"]["env"]:
+            raise CLIError(
+                f"--checkpoint: {path} was trained on {meta['ppo']['env']}, "
+                f"{args.checkpoint[0]} on {metas[0]['ppo']['env']}: one env per evaluation"
+            )
+        models.append(model)
+        metas.append(meta)
+        run = path.with_name("checkpoint.json")  # the whole run's history (best.json: to its best)
+        last = (json.loads(run.read_text()) if run.is_file() else meta)["history"][-1]
+        training.setdefault("ppo", {"wall_s": [], "env_steps": []})
+        training["ppo"]["wall_s"].append(last["wall_s"])
+        training["ppo"]["env_steps"].append(last["env_steps"])
+    name = args.env or (metas[0]["ppo"]["env"] if metas else None)
     if name is None:
         raise CLIError("--env: required without --checkpoint")
     if name not in ENVS:
         raise CLIError(f"--env: expected one of {', '.join(sorted(ENVS))}, got {name!r}")
-    if args.curve and meta is None:
+    if args.curve and not metas:
         raise CLIError("--curve: needs --checkpoint")
     env = ENVS[name]()
-    rows = evaluate(env, env.default_params, agents, episodes=args.episodes, seed=args.seed)
+    agents = {"ppo": [_agent.as_policy(m) for m in models]} if models else {}
+    rows = evaluate(env, env.default_params, agents, args.episodes, args.seed, training=training)
     print_table(rows, f"{name}: {args.episodes} episodes, seed {args.seed}")
     if args.json:
         write_json(args.json, rows)
     if args.curve:
         learning_curve(
-            meta["history"],
+            metas[0]["history"],
             args.curve,
             title=f"PPO on {name}",
             baselines={k: v["return_mean"] for k, v in rows.items() if k != "ppo"},
@@ -828,14 +840,17 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser(
         "evaluate",
         help="score a trained agent next to the baseline policies",
-        description="Run the agent (mean action), the paper's PD CNS, zero, random and "
-        "pre-tension policies on the same fixed episodes of the checkpoint's env; print the "
-        "table (return, tip error, fraction terminated).",
+        description="Run the agents (mean action; one per checkpoint), the paper's PD CNS, "
+        "zero, random and pre-tension policies on the same fixed episodes of the checkpoints' "
+        "env; print the table: mean and 95 % stratified bootstrap interval (seeds, then "
+        "episodes) of return and errors, fraction terminated, training time and env steps.",
     )
     p.add_argument(
         "--checkpoint",
         metavar="FILE",
-        help="checkpoint.eqx or best.eqx from `jaxphal train` (omit: baselines only)",
+        nargs="+",
+        help="checkpoint.eqx or best.eqx from `jaxphal train`, one per training seed "
+        "(omit: baselines only)",
     )
     p.add_argument("--env", help="env (default: the checkpoint's)")
     p.add_argument("--episodes", type=int, default=16)

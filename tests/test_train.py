@@ -3,6 +3,7 @@ bad input in one line."""
 
 from __future__ import annotations
 
+import json
 import subprocess
 import sys
 
@@ -14,7 +15,7 @@ import pytest
 from jaxphal import envs
 from jaxphal.envs import policies
 from jaxphal.train import _agent, ppo
-from jaxphal.train.evaluate import evaluate
+from jaxphal.train.evaluate import bootstrap_ci, evaluate, scores
 
 ROOT = __import__("pathlib").Path(__file__).resolve().parent.parent
 
@@ -165,9 +166,9 @@ def test_shipped_training_run_beats_the_pd_cns(tmp_path, task):
     tip error below the CNS's."""
     result = ppo.train(ppo.PPOConfig(env=task), tmp_path, progress=False, eval_episodes=16)
     rows = result["eval"]
-    assert rows["ppo"]["terminated"] == 0.0
+    assert rows["ppo"]["terminated_mean"] == 0.0
     assert rows["ppo"]["return_mean"] > rows["pd_cns"]["return_mean"], rows
-    assert rows["ppo"]["tip_error_mm"] < rows["pd_cns"]["tip_error_mm"], rows
+    assert rows["ppo"]["tip_error_mm_mean"] < rows["pd_cns"]["tip_error_mm_mean"], rows
 
 
 def test_terminating_never_beats_the_worst_continuation_in_ppo_returns():
@@ -195,3 +196,53 @@ def test_terminating_never_beats_the_worst_continuation_in_ppo_returns():
     shaped = float(ppo.discounted_reward(env, params, gamma, r, term, info))
     assert shaped <= worst + 1e-12 * abs(worst)
     np.testing.assert_allclose(shaped, worst, rtol=1e-9)
+
+
+def test_bootstrap_one_seed_is_scipys_percentile_bootstrap():
+    """With one seed the stratified interval is the ordinary bootstrap over episodes:
+    scipy's percentile interval of the mean, to Monte Carlo precision."""
+    from scipy import stats
+
+    x = np.random.default_rng(3).gamma(2.0, 1.5, 64)
+    lo, hi = bootstrap_ci(x[None], resamples=20_000)
+    ref = stats.bootstrap((x,), np.mean, n_resamples=20_000, method="percentile", rng=1)
+    width = hi - lo
+    assert lo < x.mean() < hi
+    np.testing.assert_allclose([lo, hi], ref.confidence_interval, atol=0.05 * width)
+
+
+def test_bootstrap_counts_the_spread_between_seeds():
+    """Five seeds whose episode means differ: the stratified interval is wider than the
+    one that pools all episodes as if from one seed, and no spread gives no width."""
+    rng = np.random.default_rng(0)
+    x = rng.normal(0.0, 1.0, (5, 64)) + 3.0 * rng.normal(size=(5, 1))
+    lo, hi = bootstrap_ci(x)
+    plo, phi = bootstrap_ci(x.reshape(1, -1))
+    assert lo < x.mean() < hi and hi - lo > 2 * (phi - plo)
+    assert bootstrap_ci(np.full((5, 64), 2.5)) == (2.5, 2.5)
+
+
+def test_evaluate_refuses_checkpoints_of_different_envs(short_run, tmp_path):
+    _, out, _ = short_run
+    other = tmp_path / "reach.eqx"
+    other.write_bytes((out / "checkpoint.eqx").read_bytes())
+    meta = json.loads((out / "checkpoint.json").read_text())
+    meta["ppo"]["env"] = "PhalangeReach"
+    other.with_suffix(".json").write_text(json.dumps(meta))
+    r = _cli("evaluate", "--checkpoint", str(out / "checkpoint.eqx"), str(other))
+    assert r.returncode == 2 and "Traceback" not in r.stderr
+    assert r.stderr.strip().endswith("one env per evaluation"), r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1, r.stderr
+
+
+@pytest.mark.slow
+def test_scores_stack_one_row_per_seed():
+    """An agent of two "seeds" (the zero and the pre-tension policy) scores, seed by seed,
+    what each scores as a baseline on the same episodes."""
+    env = envs.PhalangeTrack()
+    pols = [policies.zero(), policies.pretension()]
+    got = scores(env, env.default_params, {"two": pols}, 3, baselines=("zero", "pretension"))
+    for k in ("return", "terminated", "tip_error_mm"):
+        assert got["two"][k].shape == (2, 3)
+        np.testing.assert_array_equal(got["two"][k][0], got["zero"][k][0])
+        np.testing.assert_array_equal(got["two"][k][1], got["pretension"][k][0])

@@ -1,13 +1,14 @@
-"""Score a trained agent next to the baselines on fixed seeds.
+"""Score trained agents next to the baselines on fixed episodes, with bootstrap intervals.
 
-    jaxphal evaluate --checkpoint runs/track/best.eqx [--episodes 16]
+    jaxphal evaluate --checkpoint runs/track-s*/best.eqx --episodes 64
 
 Every policy runs the same episodes (the same reset keys, so the same tasks) of the
-checkpoint's env with its default params: the trained PPO agent (mean action), the
-paper's PD CNS (`envs.policies.pd_cns`, gains of the env's physics config), zero,
-uniform random, and holding the pre-tension. Prints a table (mean and standard
-deviation of the return, mean tip error over the steps before any termination,
-fraction of episodes terminated) and with --json writes it.
+checkpoints' env with its default params: the trained PPO agents (mean action; one per
+training seed), the paper's PD CNS (`envs.policies.pd_cns`, gains of the env's physics
+config), zero, uniform random, and holding the pre-tension. For each policy: the mean
+return and error (over seeds and episodes) with a 95 % stratified bootstrap interval
+(training seeds resampled, then the episodes of each drawn seed), the fraction of
+episodes terminated, and for trained agents their training wall time and env steps.
 """
 
 from __future__ import annotations
@@ -18,6 +19,55 @@ import numpy as np
 from jaxphal.envs import policies
 from jaxphal.files import write_atomic
 
+LEVEL = 0.95
+
+
+def scores(env, params, agents: dict, episodes: int, seed: int = 0, baselines=()) -> dict:
+    """{policy: {"return", "terminated", <error>: array (seeds, episodes)}}: every policy of
+    `agents` ({name: [Policy per training seed]}) and of `baselines` (names in
+    `policies.BASELINES`, one "seed" each) on the same `episodes` fixed episodes; the
+    errors are the env's (`tip_error_mm`, on a finger task also `posture_error_deg`),
+    means over the steps before any termination."""
+    pols = {name: list(ps) for name, ps in agents.items()}
+    pols.update({name: [policies.BASELINES[name]()] for name in baselines})
+    key = jax.random.PRNGKey(seed)
+    out = {}
+    for name, members in pols.items():
+        runs = [policies.rollout(env, pol, params, key, episodes) for pol in members]
+        keys = ["return", "terminated"] + [k[5:] for k in runs[0] if k.startswith("mean_")]
+        src = {k: ("mean_" + k if "mean_" + k in runs[0] else k) for k in keys}
+        out[name] = {k: np.stack([np.asarray(r[src[k]], float) for r in runs]) for k in keys}
+    return out
+
+
+def bootstrap_ci(x, level: float = LEVEL, resamples: int = 10_000, seed: int = 0):
+    """Percentile interval of the mean of `x` (seeds, episodes) by a stratified bootstrap:
+    the seeds drawn with replacement, then the episodes of each drawn seed. With one seed
+    it is the ordinary bootstrap over episodes."""
+    x = np.atleast_2d(np.asarray(x, float))
+    n_seeds, n_eps = x.shape
+    rng = np.random.default_rng(seed)
+    s = rng.integers(0, n_seeds, (resamples, n_seeds, 1))
+    e = rng.integers(0, n_eps, (resamples, n_seeds, n_eps))
+    means = x[s, e].mean(axis=(1, 2))
+    lo, hi = np.quantile(means, [(1 - level) / 2, (1 + level) / 2])
+    return float(lo), float(hi)
+
+
+def summarise(scored: dict, training: dict | None = None) -> dict:
+    """{policy: row}: for each measure of `scores` its mean and 95 % interval
+    (`<measure>_mean`, `<measure>_ci`), seeds, episodes; `training` adds
+    {policy: {"wall_s": [...], "env_steps": [...]}} per seed."""
+    rows = {}
+    for name, measures in scored.items():
+        row = {"seeds": measures["return"].shape[0], "episodes": measures["return"].shape[1]}
+        for k, x in measures.items():
+            row[f"{k}_mean"] = float(x.mean())
+            row[f"{k}_ci"] = bootstrap_ci(x)
+        row.update((training or {}).get(name, {}))
+        rows[name] = row
+    return rows
+
 
 def evaluate(
     env,
@@ -26,33 +76,38 @@ def evaluate(
     episodes: int = 16,
     seed: int = 0,
     baselines=("pd_cns", "zero", "random", "pretension"),
+    training: dict | None = None,
 ) -> dict:
-    """{policy name: {return_mean, return_std, tip_error_mm, terminated, episodes}}."""
-    pols = dict(agents)
-    pols.update({name: policies.BASELINES[name]() for name in baselines})
-    key = jax.random.PRNGKey(seed)
-    rows = {}
-    for name, pol in pols.items():
-        res = policies.rollout(env, pol, params, key, episodes)
-        ret = np.asarray(res["return"])
-        rows[name] = {
-            "return_mean": float(ret.mean()),
-            "return_std": float(ret.std()),
-            "tip_error_mm": float(np.asarray(res["mean_tip_error_mm"]).mean()),
-            "terminated": float(np.asarray(res["terminated"]).mean()),
-            "episodes": episodes,
-        }
-    return rows
+    """`summarise(scores(...))`: `agents` maps a name to one policy or to a list of them
+    (one per training seed)."""
+    agents = {k: v if isinstance(v, list | tuple) else [v] for k, v in agents.items()}
+    return summarise(scores(env, params, agents, episodes, seed, baselines), training)
+
+
+def _errors(row) -> list[str]:
+    return [k[: -len("_mean")] for k in row if k.endswith(("_mm_mean", "_deg_mean"))]
 
 
 def print_table(rows: dict, title: str) -> None:
-    print(f"\n== {title}")
-    print(f"{'policy':12s} {'return':>18s} {'tip error [mm]':>15s} {'terminated':>11s}")
+    """Mean [95 % interval] of return and errors, fraction terminated, and training cost."""
+    errors = _errors(next(iter(rows.values())))
+    unit = {k: k.rsplit("_", 1)[1] for k in errors}
+    head = [f"{'policy':11s} {'seeds':>5s} {'return':>26s}"]
+    head += [f"{k.rsplit('_', 1)[0].replace('_', ' ') + ' [' + unit[k] + ']':>26s}" for k in errors]
+    head += [f"{'terminated':>10s}"] + [f"{'training':>17s}"] * any(
+        "wall_s" in r for r in rows.values()
+    )
+    print(f"\n== {title}\n" + " ".join(head))
     for name, r in rows.items():
-        print(
-            f"{name:12s} {r['return_mean']:10.2f} ± {r['return_std']:6.2f} "
-            f"{r['tip_error_mm']:15.3f} {r['terminated']:10.0%}"
-        )
+        cells = [f"{name:11s} {r['seeds']:5d}"]
+        for k in ["return", *errors]:
+            lo, hi = r[f"{k}_ci"]
+            cells.append(f"{r[k + '_mean']:9.3f} [{lo:7.3f}, {hi:7.3f}]".rjust(26))
+        cells.append(f"{r['terminated_mean']:10.0%}")
+        if "wall_s" in r:
+            minutes, steps = np.mean(r["wall_s"]) / 60, np.mean(r["env_steps"]) / 1e6
+            cells.append(f"{minutes:5.1f} min {steps:4.1f}M")
+        print(" ".join(cells))
 
 
 def learning_curve(history, path, title="PPO", baselines: dict | None = None) -> None:

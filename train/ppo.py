@@ -315,7 +315,10 @@ def train(
     result = {"history": history, "model": model, "best": best}
     baselines = {}
     if eval_episodes > 0:
-        rows = evaluate(env, params, {"ppo": _agent.as_policy(best)}, episodes=eval_episodes)
+        cost = {"wall_s": [history[-1]["wall_s"]], "env_steps": [history[-1]["env_steps"]]}
+        rows = evaluate(
+            env, params, {"ppo": _agent.as_policy(best)}, eval_episodes, training={"ppo": cost}
+        )
         print_table(rows, f"{cfg.env}: {eval_episodes} episodes, seed 0")
         write_json(out / "eval.json", rows)
         result["eval"] = rows
