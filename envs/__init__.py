@@ -16,11 +16,14 @@ import jaxphal
 from ._env import (
     OBS_SIZE,
     REASONS,
+    Draw,
     EnvParams,
     EnvState,
     PhalangeEnv,
     PhalangeReach,
     PhalangeTrack,
+    Randomisation,
+    plant_physics,
     settle,
 )
 from ._finger import FingerEnv, FingerPose, FingerReach, FingerTrack
@@ -36,6 +39,7 @@ __all__ = [
     "KIND_NAMES",
     "OBS_SIZE",
     "REASONS",
+    "Draw",
     "EnvParams",
     "EnvState",
     "FingerEnv",
@@ -47,7 +51,9 @@ __all__ = [
     "PhalangeReach",
     "PhalangeTrack",
     "PhalangeVectorEnv",
+    "Randomisation",
     "Task",
+    "plant_physics",
     "reset_key",
     "settle",
 ]

@@ -71,6 +71,13 @@ class EnvParams(eqx.Module):
       error a step is charged (the task's unit: mm of tip error, deg of posture
       error), and with the most effort what a terminated episode is charged per second
       left (`termination_rate`); limits: divergence thresholds.
+
+    Variants (all traced; the defaults leave them off): obs_noise, the standard
+    deviation of Gaussian noise on the observation's sensory blocks (in their O(1)
+    units); delay, control steps by which those blocks lag the plant (at most the env's
+    `max_delay`); strength, one factor per MTU on f_max (weakness: < 1); randomise,
+    per-episode draws of the real plant's masses, K_SE and attachment points
+    (`Randomisation`).
     """
 
     physics: Params
@@ -85,7 +92,32 @@ class EnvParams(eqx.Module):
     max_slack: Float[Array, ""]  # [m] SE slack beyond which the free end has flown off
     length_range: Float[Array, 2]  # tendon length / upright length must stay inside
     max_joint: Float[Array, ""]  # [m] joint gap (a base O11 from its parent's tip)
+    obs_noise: Float[Array, ""]  # std of the sensory blocks' noise [their O(1) units]
+    delay: Int[Array, ""]  # [control steps] the sensory blocks lag the plant
+    strength: Float[Array, " n"]  # factor on f_max per MTU (1: intact)
+    randomise: Randomisation
     ranges: tasks.TrackRanges | tasks.ReachRanges
+
+
+class Randomisation(eqx.Module):
+    """Per-episode draws of the real plant's physical parameters, each uniform in its
+    range (the defaults, (1, 1) and 0, draw nothing). The PD CNS baseline keeps the
+    nominal physics: its internal model does not know the draw."""
+
+    mass: Float[Array, 2]  # factor range on each segment's mass (one draw per segment)
+    kse: Float[Array, 2]  # factor range on K_SE (one draw per MTU)
+    attachment: Float[Array, ""]  # [m] most offset of each coordinate of every origin,
+    # via point and insertion (body coordinates of its segment): the moment arms
+
+
+class Draw(eqx.Module):
+    """One episode's `Randomisation` draw: factors and attachment offsets [m]."""
+
+    mass: Float[Array, " N"]
+    kse: Float[Array, " n"]
+    origins: Float[Array, "n 3"]
+    via: Float[Array, "n v 3"]
+    insertions: Float[Array, "n 3"]
 
 
 class EnvState(eqx.Module):
@@ -95,6 +127,21 @@ class EnvState(eqx.Module):
     steps: Int[Array, ""]
     last_action: Float[Array, " n"]  # a in [0, 1]^n, as applied
     rest_length: Float[Array, " n"]  # tendon lengths at the start [m]
+    draw: Draw  # this episode's physical parameters (`plant_physics`)
+    sensed: Float[Array, "d s"]  # the sensory blocks of the last max_delay + 1 steps, newest first
+
+
+def plant_physics(state: EnvState, params: EnvParams) -> Params:
+    """The real plant's physics in this episode: `params.physics` with the episode's
+    `Draw` applied (the nominal physics where `params.randomise` draws nothing)."""
+    ph, d = params.physics, state.draw
+    mass = ph.phalange.mass * jnp.reshape(d.mass, jnp.shape(ph.phalange.mass))
+    m = ph.mtu
+    return eqx.tree_at(
+        lambda p: (p.phalange.mass, p.mtu.kse, p.mtu.origins, p.mtu.via, p.mtu.insertions),
+        ph,
+        (mass, m.kse * d.kse, m.origins + d.origins, m.via + d.via, m.insertions + d.insertions),
+    )
 
 
 # EnvParams defaults (SI units; error_cap in mm of tip error).
@@ -108,12 +155,19 @@ _DEFAULTS = dict(
     max_slack=0.005,
     length_range=(0.5, 1.6),
     max_joint=0.001,
+    obs_noise=0.0,
+    delay=0,
+    strength=1.0,
+    randomise={},
 )
-# EnvParams scalars that must be positive (the rest: w_effort >= 0, length_range).
-_POSITIVE = ("dt", "horizon", "f_max", "error_cap", "max_force", "max_slack", "max_joint")
+# EnvParams values that must be positive (the rest: >= 0, length_range, randomise).
+_POSITIVE = (
+    "dt", "horizon", "f_max", "error_cap", "max_force", "max_slack", "max_joint", "strength"
+)  # fmt: skip
+_RANDOMISE = dict(mass=(1.0, 1.0), kse=(1.0, 1.0), attachment=0.0)
 
 
-def _check_env_values(values: dict) -> None:
+def _check_env_values(values: dict, max_delay: int) -> None:
     """One-line ValueErrors naming the EnvParams field, as the config's checks do."""
 
     def bad(key, rule, value):
@@ -122,14 +176,28 @@ def _check_env_values(values: dict) -> None:
     values = {k: v for k, v in values.items() if k != "ranges"}
     if any(isinstance(x, jax.core.Tracer) for x in jax.tree_util.tree_leaves(values)):
         return  # traced (under jit or vmap): check before tracing
-    for key, value in values.items():
+    randomise = values.pop("randomise")
+    unknown = set(randomise) - set(_RANDOMISE)
+    if unknown:
+        bad("randomise", f"a dict of {', '.join(_RANDOMISE)}", sorted(unknown)[0])
+    for key, value in {**values, **{f"randomise.{k}": v for k, v in randomise.items()}}.items():
         a = np.asarray(value, dtype=float)
         if not np.isfinite(a).all():
             bad(key, "finite", value)
         if key in _POSITIVE and not (a > 0).all():
             bad(key, "> 0", value)
-    if float(values["w_effort"]) < 0:
-        bad("w_effort", ">= 0", values["w_effort"])
+    for key in ("w_effort", "obs_noise"):
+        if float(values[key]) < 0:
+            bad(key, ">= 0", values[key])
+    delay = values["delay"]
+    if not (float(delay).is_integer() and 0 <= delay <= max_delay):
+        bad("delay", f"a whole number of control steps in [0, max_delay = {max_delay}]", delay)
+    for key in ("mass", "kse"):
+        lo, hi = (float(x) for x in np.broadcast_to(randomise.get(key, (1.0, 1.0)), 2))
+        if not 0 < lo <= hi:
+            bad(f"randomise.{key}", "(lo, hi) with 0 < lo <= hi", randomise[key])
+    if float(randomise.get("attachment", 0.0)) < 0:
+        bad("randomise.attachment", ">= 0 [m]", randomise["attachment"])
     lo, hi = map(float, values["length_range"])
     if not 0 < lo < 1 < hi:
         bad("length_range", "(lo, hi) with 0 < lo < 1 < hi", values["length_range"])
@@ -212,11 +280,13 @@ class PhalangeEnv:
     """Base class: the plant, observation, reward and termination shared by the tasks.
 
     Static settings (changing them recompiles): `n_sub`, ROS2 substeps per control
-    interval, and `n_jac`, Jacobians formed per interval (`jaxphal.plant.advance`).
+    interval, `n_jac`, Jacobians formed per interval (`jaxphal.plant.advance`), and
+    `max_delay`, the longest sensory delay `EnvParams.delay` may ask for [control steps].
     """
 
     n_sub: int = 2
     n_jac: int = 1
+    max_delay: int = 10
     config: str = "circumduction"  # physics (a shipped case): joint free about X0 and Z0
 
     name = "PhalangeEnv"
@@ -248,14 +318,23 @@ class PhalangeEnv:
                 f"{self.config!r} has {self.num_actions} (its num_actions and obs_size)"
             )
         values.update(overrides)
-        _check_env_values(values)
+        if isinstance(values["randomise"], Randomisation):
+            values["randomise"] = {k: getattr(values["randomise"], k) for k in _RANDOMISE}
+        _check_env_values(values, self.max_delay)
         ranges = values.pop("ranges")
+        randomise = Randomisation(
+            **{k: f(v) for k, v in (_RANDOMISE | values.pop("randomise")).items()}
+        )
+        values["strength"] = jnp.broadcast_to(f(values["strength"]), (physics.n_mtu,))
+        delay = jnp.asarray(values.pop("delay"), jnp.int32)
         plant0, f0 = self.start(physics, float(values["dt"]))
         return EnvParams(
             physics=physics,
             plant0=plant0,
-            a0=f0 / f(values["f_max"]),
+            a0=f0 / (f(values["f_max"]) * values["strength"]),
             ranges=ranges,
+            randomise=randomise,
+            delay=delay,
             **{k: f(v) for k, v in values.items()},
         )
 
@@ -297,14 +376,49 @@ class PhalangeEnv:
         """Control intervals per episode, round(horizon / dt) (at least 1), traced."""
         return jnp.maximum(jnp.round(params.horizon / params.dt), 1.0).astype(jnp.int32)
 
+    def draw(self, key: PRNGKeyArray, params: EnvParams) -> Draw:
+        """An episode's draw of `params.randomise` (factors and offsets uniform)."""
+        rnd, m = params.randomise, params.physics.mtu
+        k_mass, k_kse, k_o, k_v, k_i = jax.random.split(key, 5)
+
+        def factor(k, lohi, n):
+            return lohi[0] + (lohi[1] - lohi[0]) * jax.random.uniform(k, (n,), jnp.float64)
+
+        def offset(k, like):  # exactly zero where nothing is drawn
+            u = jax.random.uniform(k, like.shape, jnp.float64, -1.0, 1.0)
+            return jnp.where(rnd.attachment > 0, rnd.attachment * u, jnp.zeros_like(like))
+
+        return Draw(
+            factor(k_mass, rnd.mass, params.physics.phalange.n),
+            factor(k_kse, rnd.kse, m.origins.shape[0]),
+            offset(k_o, m.origins),
+            offset(k_v, m.via),
+            offset(k_i, m.insertions),
+        )
+
     # ------------------------------------------------------------------ API
     def reset(self, key: PRNGKeyArray, params: EnvParams) -> tuple[Array, EnvState]:
-        """First observation and state of a new episode (task sampled from `key`)."""
+        """First observation and state of a new episode: the task sampled from `key`,
+        the physical parameters drawn (`draw`), the sensory history filled with the
+        start."""
         task = self.sample_task(key, params.ranges)
         plant = params.plant0
-        r = phys.readout(plant, params.physics)
-        state = EnvState(plant, task, jnp.zeros(()), jnp.zeros((), jnp.int32), params.a0, r.length)
-        return self.observe(state, params), state
+        zero = jnp.zeros(())
+        state = EnvState(
+            plant,
+            task,
+            zero,
+            jnp.zeros((), jnp.int32),
+            params.a0,
+            zero,
+            self.draw(jax.random.fold_in(key, 1), params),
+            jnp.zeros((self.max_delay + 1, 0)),
+        )
+        r = phys.readout(plant, plant_physics(state, params))
+        state = eqx.tree_at(lambda s: s.rest_length, state, r.length)
+        sensed = jnp.tile(self.sense(r, state, params), (self.max_delay + 1, 1))
+        state = eqx.tree_at(lambda s: s.sensed, state, sensed)
+        return self.observe(state, params, jax.random.fold_in(key, 2)), state
 
     def step(self, key: PRNGKeyArray, state: EnvState, action, params: EnvParams):
         """`step_env`, then a reset where the episode ended (gymnax auto-reset)."""
@@ -320,19 +434,22 @@ class PhalangeEnv:
         return jax.lax.select(done, obs_reset, obs), state, reward, terminated, truncated, info
 
     def step_env(self, key: PRNGKeyArray, state: EnvState, action, params: EnvParams):
-        """Advance one control interval with a = clip(action, 0, 1) held constant."""
-        del key  # the dynamics are deterministic
+        """Advance one control interval with a = clip(action, 0, 1) held constant: the
+        activation forces F_CF = f_max strength a. `key` draws the observation's noise
+        (None: none)."""
         a = jnp.clip(jnp.asarray(action, jnp.float64), 0.0, 1.0)
-        plant = phys.advance(
-            state.plant, params.f_max * a, params.physics, params.dt, self.n_sub, self.n_jac
-        )
+        physics = plant_physics(state, params)
+        f_cf = params.f_max * params.strength * a
+        plant = phys.advance(state.plant, f_cf, physics, params.dt, self.n_sub, self.n_jac)
         # (A non-finite action gives a non-finite plant: terminated, "non_finite".)
         # Time is the step count times dt (no drift from summing dt), and an episode is
         # truncated after exactly n_steps = round(horizon / dt) steps at any dt.
         steps = state.steps + 1
         t = steps.astype(params.dt.dtype) * params.dt
         a = jnp.where(jnp.isfinite(a), a, 0.0)  # what the observation reports
-        new = EnvState(plant, state.task, t, steps, a, state.rest_length)
+        new = eqx.tree_at(
+            lambda s: (s.plant, s.t, s.steps, s.last_action), state, (plant, t, steps, a)
+        )
         reason = self.divergence(new, params)
         terminated = reason > 0
         truncated = (steps >= self.num_steps(params)) & ~terminated
@@ -343,6 +460,8 @@ class PhalangeEnv:
             eqx.tree_at(lambda s: (s.t, s.steps, s.last_action), state, (t, new.steps, a)),
             new,
         )
+        now = self.sense(phys.readout(new.plant, physics), new, params)
+        new = eqx.tree_at(lambda s: s.sensed, new, jnp.concatenate([now[None], new.sensed[:-1]]))
         effort = jnp.sum(a**2)
         # A step costs at most `termination_rate` (the error capped, a <= 1); a terminated
         # step is charged that rate for itself and for the rest of the horizon, so ending
@@ -357,13 +476,14 @@ class PhalangeEnv:
             "termination_reason": reason,
             "t": t,
         }
-        return self.observe(new, params), new, reward, terminated, truncated, info
+        obs = self.observe(new, params, None if key is None else jax.random.fold_in(key, 2))
+        return obs, new, reward, terminated, truncated, info
 
     # ------------------------------------------------------------------ pieces
     def error(self, state: EnvState, params: EnvParams) -> tuple[Float[Array, ""], dict]:
         """The error a step is charged (in the unit of `error_cap`) and the errors
         `info` reports: here |tip - desired tip| [mm], info["tip_error_mm"]."""
-        tip = phys.readout(state.plant, params.physics).tip
+        tip = phys.readout(state.plant, plant_physics(state, params)).tip
         error = jnp.sqrt(jnp.sum((tip - self.desired_tip(state.task, state.t, params)) ** 2))
         return error * 1e3, {"tip_error_mm": error * 1e3}
 
@@ -378,7 +498,7 @@ class PhalangeEnv:
             jnp.stack([jnp.all(jnp.isfinite(x)) for x in jax.tree_util.tree_leaves(y)])
         )
         safe = jax.tree_util.tree_map(lambda x: jnp.where(finite, x, 0.0), y)
-        r = phys.readout(safe, params.physics)
+        r = phys.readout(safe, plant_physics(state, params))
         ratio = r.length / state.rest_length
         tests = jnp.stack(
             [
@@ -391,7 +511,7 @@ class PhalangeEnv:
         )
         return jnp.where(jnp.any(tests), jnp.argmax(tests) + 1, 0).astype(jnp.int32)
 
-    def observe(self, state: EnvState, params: EnvParams) -> Float[Array, " obs"]:
+    def observe(self, state: EnvState, params: EnvParams, key=None) -> Float[Array, " obs"]:
         """Observation (obs_size,), float64, every block scaled to O(1) (for 4 MTUs):
 
         [0:6]   R[:, 0], R[:, 1] (orientation, 6-D)        [6:9]   omega / 2 rad/s
@@ -401,16 +521,25 @@ class PhalangeEnv:
         [30:33] desired velocity / 0.05 m/s               [33:42] desired at +50, 100, 200 ms
         [42:46] last action a                             [46]    phase t / horizon
 
+        The sensory blocks, [0:27], are those of `params.delay` steps ago, with Gaussian
+        noise of standard deviation `params.obs_noise` drawn from `key` (None: none).
         Clipped to +-OBS_LIMIT (reached only in violent transients).
         """
-        r = phys.readout(state.plant, params.physics)
+        sensed = state.sensed[params.delay]
+        if key is not None:
+            noise = params.obs_noise * jax.random.normal(key, sensed.shape, sensed.dtype)
+            sensed = jnp.where(params.obs_noise > 0, sensed + noise, sensed)
         parts = [
-            *self._sensors(r, state, params),
+            sensed,
             *self._goal(state, params),
             state.last_action,
             (state.t / params.horizon)[None],
         ]
         return jnp.clip(jnp.concatenate(parts), -OBS_LIMIT, OBS_LIMIT)
+
+    def sense(self, r: phys.Readout, state: EnvState, params: EnvParams) -> Float[Array, " s"]:
+        """The observation's sensory blocks (`_sensors`) of the plant read out as `r`."""
+        return jnp.concatenate(self._sensors(r, state, params))
 
     def _sensors(self, r: phys.Readout, state: EnvState, params: EnvParams) -> list:
         """The observation's plant blocks, rot to force (see `observe`)."""

@@ -16,13 +16,15 @@ import numpy as np
 
 from jaxphal import plant as phys
 
+from ._env import plant_physics
+
 
 @functools.partial(jax.jit, static_argnums=0)
 def _scene(env, state, params):
     """What a frame shows, in one compiled call [m]: each segment's base and tip, the
     tendon paths, the SE forces / F_max, the target and the episode's desired tip path
     (120 points)."""
-    r = phys.readout(state.plant, params.physics)
+    r = phys.readout(state.plant, plant_physics(state, params))
     want = env.desired_tip(state.task, state.t, params)
     ts = jnp.linspace(0.0, params.horizon, 120)
     path = jax.vmap(lambda t: env.desired_tip(state.task, t, params))(ts)

@@ -93,7 +93,7 @@ def pd_cns(kp=None, rd=None, n_sub: int = 1) -> Policy:
         ctl = ph.controller
         k_p = ctl.kp if kp is None else kp
         r_d = ctl.rd if rd is None else rd
-        r = phys.readout(s.plant, ph)
+        r = phys.readout(s.plant, _env.plant_physics(s, params))  # the real tendons
         v_len, v_rate = phys.virtual_tendons(ps.virtual, ph)
         f_cf = k_p * (r.length - v_len) + r_d * (r.length_rate - v_rate) + ctl.pretension
         f_cf = jnp.maximum(f_cf, 0.0)
@@ -135,7 +135,7 @@ def rollout(env, policy: Policy, params, key, num_envs: int, num_steps: int | No
                 terminated=te & live,
                 reason=jnp.where(live, info["termination_reason"], 0),
                 err={k: jnp.where(live & ~te, info[k], 0.0) for k in _errors(info)},
-                tip=phys.readout(s2.plant, params.physics).tip,
+                tip=phys.readout(s2.plant, _env.plant_physics(s2, params)).tip,
                 desired=env.desired_tip(s2.task, s2.t, params),
             )
             return (obs2, s2, ps, done | te | tr), out

@@ -256,6 +256,12 @@ def test_spaces_follow_the_physics():
         ({"w_effort": -1.0}, "make_params: w_effort: must be >= 0, got -1.0"),
         ({"error_cap": 0.0}, "make_params: error_cap: must be > 0"),
         ({"length_range": (1.2, 1.6)}, "make_params: length_range: must be (lo, hi) with"),
+        ({"obs_noise": -0.1}, "make_params: obs_noise: must be >= 0, got -0.1"),
+        ({"delay": 1.5}, "make_params: delay: must be a whole number of control steps"),
+        ({"strength": (1, 0, 1, 1)}, "make_params: strength: must be > 0"),
+        ({"randomise": {"mass": (1.2, 0.8)}}, "make_params: randomise.mass: must be (lo, hi)"),
+        ({"randomise": {"masses": 1}}, "make_params: randomise: must be a dict of mass, kse,"),
+        ({"randomise": {"attachment": -1e-3}}, "make_params: randomise.attachment: must be >="),
     ],
 )
 def test_make_params_refuses_bad_values_in_one_line(overrides, message):
@@ -612,3 +618,140 @@ def test_gymnax_adapter_runs_in_gymnax_wrappers():
     v = GymnaxToVectorGymWrapper(env, num_envs=3, params=params)
     v.reset(seed=0)
     assert v.step(np.full((3, 4), 0.1))[0].shape == (3, envs.OBS_SIZE)
+
+
+# ---------------------------------------------------------------- variants (EnvParams)
+
+
+@pytest.fixture(scope="module")
+def run_variant(track):
+    """(obs (T+1, obs), start state, states (T,), terminated (T,)) of the steps of
+    `actions` (T, 4) from the reset of `key` under `params`: one compiled program for
+    every variant (T = 40 throughout)."""
+
+    @jax.jit
+    def run(params, key, actions):
+        obs, s = track.reset(key, params)
+
+        def body(s, xs):
+            k, a = xs
+            o, s, _, te, *_ = track.step_env(k, s, a, params)
+            return s, (o, s, te)
+
+        keys = jax.random.split(jax.random.fold_in(key, 7), actions.shape[0])
+        _, (o, ss, te) = jax.lax.scan(body, s, (keys, actions))
+        return jnp.concatenate([obs[None], o]), s, ss, te
+
+    return run
+
+
+def _actions(n=40, seed=0):
+    return jnp.asarray(np.random.default_rng(seed).uniform(0.05, 0.2, (n, 4)))
+
+
+def test_variants_are_off_by_default(track, run_variant):
+    """Default params draw nothing: the episode's physics is the nominal one, value for
+    value, and the observation is the plant's own (as `observe` read it before)."""
+    from jaxphal.envs import _env
+
+    params = track.default_params
+    obs, s0, ss, _ = run_variant(params, jax.random.PRNGKey(3), _actions())
+    nominal = jax.tree_util.tree_leaves(params.physics)
+    episode = jax.tree_util.tree_leaves(_env.plant_physics(s0, params))
+    assert all(np.array_equal(np.broadcast_to(a, np.shape(b)), b) for a, b in zip(nominal, episode))
+    at = _env.obs_layout(4)
+    last = jax.tree_util.tree_map(lambda x: x[-1], ss)
+    r = phys.readout(last.plant, params.physics)
+    # (compiled in the scan, and eagerly here: equal to round-off)
+    np.testing.assert_allclose(obs[-1][at["force"]], r.f_se / params.f_max, rtol=1e-12)
+    assert int(params.delay) == 0 and float(params.obs_noise) == 0.0
+
+
+def test_delay_shows_the_sensors_of_k_steps_ago(track, run_variant):
+    """With delay k the sensory blocks at step t are the undelayed run's at t - k (the
+    start's before that); the goal, last action and phase are not delayed; the plant is
+    the same. delay is traced: both runs share one compiled program."""
+    from jaxphal.envs import _env
+
+    key, acts, k = jax.random.PRNGKey(1), _actions(), 3
+    base = track.default_params
+    delayed = eqx.tree_at(lambda p: p.delay, base, jnp.asarray(k, jnp.int32))
+    o0, _, s0, _ = run_variant(base, key, acts)
+    compiled = run_variant._cache_size()
+    o3, _, s3, _ = run_variant(delayed, key, acts)
+    assert run_variant._cache_size() == compiled
+    sens = slice(0, _env.obs_layout(4)["force"].stop)
+    o0, o3 = np.asarray(o0), np.asarray(o3)
+    np.testing.assert_array_equal(o3[k:, sens], o0[:-k, sens])
+    np.testing.assert_array_equal(o3[:k, sens], np.broadcast_to(o0[0, sens], (k, sens.stop)))
+    np.testing.assert_array_equal(o3[:, sens.stop :], o0[:, sens.stop :])
+    np.testing.assert_array_equal(np.asarray(s3.plant.real.p), np.asarray(s0.plant.real.p))
+    with pytest.raises(ValueError, match=r"delay: must be a whole number .* max_delay = 10"):
+        track.make_params(delay=11)
+
+
+def test_obs_noise_is_gaussian_on_the_sensory_blocks_only(track, run_variant):
+    """Noise of std sigma on the sensory blocks (measured std within 10 %, mean within
+    3 standard errors of 0), none on the others, and the plant unchanged."""
+    from jaxphal.envs import _env
+
+    key, acts, sigma = jax.random.PRNGKey(2), _actions(), 0.05
+    base = track.default_params
+    noisy = eqx.tree_at(lambda p: p.obs_noise, base, jnp.asarray(sigma))
+    clean, _, s0, _ = run_variant(base, key, acts)
+    obs, _, s1, _ = run_variant(noisy, key, acts)
+    stop = _env.obs_layout(4)["force"].stop
+    d = (np.asarray(obs) - np.asarray(clean))[:, :stop].ravel()
+    assert abs(d.std() / sigma - 1) < 0.1 and abs(d.mean()) < 3 * sigma / np.sqrt(d.size)
+    np.testing.assert_array_equal(np.asarray(obs)[:, stop:], np.asarray(clean)[:, stop:])
+    np.testing.assert_array_equal(np.asarray(s1.plant.real.p), np.asarray(s0.plant.real.p))
+
+
+def test_weakness_scales_the_force_and_keeps_the_start(track, run_variant):
+    """strength s_i: F_CF = f_max s_i a_i (the plant advanced by jaxphal.plant with those
+    forces); a0 = F_PT / (f_max s_i), so the start still holds: F_SE stays F_PT."""
+    strength = np.array([1.0, 0.5, 0.8, 1.0])
+    weak = track.make_params(strength=strength)
+    f_pt = float(weak.physics.controller.pretension)
+    np.testing.assert_allclose(np.asarray(weak.a0), f_pt / (0.05 * strength), rtol=1e-12)
+    acts = _actions()
+    _, s0, ss, _ = run_variant(weak, jax.random.PRNGKey(0), acts)
+    want = phys.advance(s0.plant, 0.05 * strength * acts[0], weak.physics, weak.dt, 2, 1)
+    # (compiled inside the scan and eagerly: equal to round-off, 3e-14 relative)
+    np.testing.assert_allclose(ss.plant.real.p[0], want.real.p, rtol=1e-12, atol=1e-22)
+    _, _, held, _ = run_variant(weak, jax.random.PRNGKey(0), jnp.tile(weak.a0, (40, 1)))
+    f_se = np.asarray(
+        phys.readout(jax.tree_util.tree_map(lambda x: x[-1], held).plant, weak.physics).f_se
+    )
+    np.testing.assert_allclose(f_se, f_pt, rtol=1e-3)
+
+
+def test_randomisation_draws_within_ranges_per_episode(track, run_variant):
+    """Per-episode draws in their ranges, different between episodes; the episode's
+    tendons are the offset attachment points' (rest lengths against a NumPy
+    computation from the body pose); the episode runs."""
+    from jaxphal.envs import _env
+
+    rnd = dict(mass=(0.8, 1.2), kse=(0.7, 1.3), attachment=5e-4)
+    params = track.make_params(randomise=rnd)
+    keys = jax.random.split(jax.random.PRNGKey(4), 8)
+    draws = jax.vmap(lambda k: track.reset(k, params)[1].draw)(keys)
+    mass, kse = np.asarray(draws.mass), np.asarray(draws.kse)
+    assert mass.shape == (8, 1) and kse.shape == (8, 4)
+    assert (0.8 <= mass).all() and (mass <= 1.2).all() and len(np.unique(mass)) == 8
+    assert (0.7 <= kse).all() and (kse <= 1.3).all() and len(np.unique(kse)) == 32
+    for off in (draws.origins, draws.insertions):
+        off = np.asarray(off)
+        assert np.abs(off).max() <= 5e-4 and np.abs(off).max() > 2.5e-4
+    obs, s0, _, te = run_variant(params, keys[0], _actions())
+    m = params.physics.mtu
+    y = phys.readout(s0.plant, params.physics)
+    rot, base = np.asarray(y.rot).reshape(3, 3), np.asarray(y.base).reshape(3)
+    ins = base[:, None] + rot @ (np.asarray(m.insertions) + np.asarray(s0.draw.insertions)).T
+    org = np.asarray(m.origins) + np.asarray(s0.draw.origins)
+    np.testing.assert_allclose(
+        np.asarray(s0.rest_length), np.linalg.norm(ins.T - org, axis=1), rtol=1e-12
+    )
+    ep = _env.plant_physics(s0, params)
+    np.testing.assert_allclose(np.asarray(ep.mtu.kse), float(m.kse) * np.asarray(s0.draw.kse))
+    assert np.isfinite(np.asarray(obs)).all() and not np.asarray(te).any()
