@@ -235,13 +235,25 @@ def test_evaluate_refuses_checkpoints_of_different_envs(short_run, tmp_path):
     assert len(r.stderr.strip().splitlines()) == 1, r.stderr
 
 
+def test_a_single_policy_is_one_seed():
+    """A policy given alone is one seed, scored on the episodes its baseline twin gets
+    (0.1 s episodes, to stay cheap)."""
+    env = envs.PhalangeTrack()
+    params = env.make_params(horizon=0.1)
+    rows = evaluate(env, params, {"one": policies.pretension()}, 3, baselines=("pretension",))
+    assert rows["one"]["seeds"] == 1 and rows["one"]["episodes"] == 3
+    assert rows["one"]["return_mean"] == rows["pretension"]["return_mean"]
+    assert rows["one"]["return_ci"] == rows["pretension"]["return_ci"]
+
+
 @pytest.mark.slow
 def test_scores_stack_one_row_per_seed():
     """An agent of two "seeds" (the zero and the pre-tension policy) scores, seed by seed,
     what each scores as a baseline on the same episodes."""
     env = envs.PhalangeTrack()
+    params = env.make_params(horizon=0.1)
     pols = [policies.zero(), policies.pretension()]
-    got = scores(env, env.default_params, {"two": pols}, 3, baselines=("zero", "pretension"))
+    got = scores(env, params, {"two": pols}, 3, baselines=("zero", "pretension"))
     for k in ("return", "terminated", "tip_error_mm"):
         assert got["two"][k].shape == (2, 3)
         np.testing.assert_array_equal(got["two"][k][0], got["zero"][k][0])

@@ -80,7 +80,7 @@ def evaluate(
 ) -> dict:
     """`summarise(scores(...))`: `agents` maps a name to one policy or to a list of them
     (one per training seed)."""
-    agents = {k: v if isinstance(v, list | tuple) else [v] for k, v in agents.items()}
+    agents = {k: [v] if isinstance(v, policies.Policy) else list(v) for k, v in agents.items()}
     return summarise(scores(env, params, agents, episodes, seed, baselines), training)
 
 
