@@ -15,6 +15,10 @@ Sections (``--only``):
   all (`jaxphal bench` makes one CPU device per core), with Kvaerno5 and with Rodas4,
   next to a Python loop over `simulate` (each solver) and the SciPy
   reference, with peak memory;
+- ``lsoda`` (with the ``lsoda`` extra, numba and numbalsoda; skipped without): one warm
+  60 s flexion solve and a 256-member K_P sweep next to the test suite's reference
+  right-hand side in numba under numbalsoda's LSODA (tests/reference_numba.py, source
+  checkouts) in a serial loop, with each solve's COM error against a tight reference;
 - ``env`` (added by the CLI from `jaxphal.envs.bench`): env steps/s of one Gymnasium env,
   a 64-env vector env and 256 JAX-native envs stepped inside `lax.scan`;
 - ``gains`` (only with ``--only``: tens of minutes): the K_P x R_D gain range of every
@@ -26,6 +30,7 @@ Timings are best-of-N wall clock on this machine.
 from __future__ import annotations
 
 import dataclasses
+import importlib.metadata
 import importlib.util
 import itertools
 import sys
@@ -38,14 +43,15 @@ from ._config import ConfigError, load_config
 from .files import versions
 
 
-def _reference_module():
-    path = Path(__file__).resolve().parent.parent / "tests" / "reference.py"
+def _reference_module(name: str = "reference"):
+    """tests/`name`.py of this source checkout (the SciPy reference; its numba version)."""
+    path = Path(__file__).resolve().parent.parent / "tests" / f"{name}.py"
     if not path.exists():
         raise ConfigError(
-            f"{path}: the SciPy reference is part of a source checkout; "
+            f"{path}: the test suite's references are part of a source checkout; "
             "run bench there or pass --skip-reference"
         )
-    spec = importlib.util.spec_from_file_location("jaxphal_reference", path)
+    spec = importlib.util.spec_from_file_location(f"jaxphal_{name}", path)
     mod = importlib.util.module_from_spec(spec)
     sys.modules[spec.name] = mod  # dataclasses look their module up here
     spec.loader.exec_module(mod)
@@ -254,6 +260,19 @@ def bench_grad(args) -> dict:
     return rows
 
 
+def _kp_sweep(cfg, kps, devices, bump):
+    """The first (compiling) sweep of `cfg` over K_P = `kps` [N/m] on `devices`, and a call
+    that sweeps again, warm: each call new values, K_P (1 + 1e-6 next(bump)), through the
+    same compiled chunk."""
+    from ._sweep import sweep
+
+    first = sweep(cfg, {"controller.kp": kps}, devices=devices)
+    again = lambda: (
+        sweep(cfg, {"controller.kp": kps * (1 + 1e-6 * next(bump))}, devices=devices).table
+    )
+    return first, again
+
+
 def bench_sweep(args) -> dict:
     """Warm sweeps of 64 and 256 members over K_P (one compiled chunk per size) on one
     device and on all of them, and a Python loop over `simulate` (on one device), with
@@ -263,7 +282,7 @@ def bench_sweep(args) -> dict:
 
     from ._config import set_param
     from ._solve import _solve_jit
-    from ._sweep import _compiled, sweep
+    from ._sweep import _compiled
 
     base = load_config(args.config, ["sim.energy=false"])
     kp = float(base.params.controller.kp)
@@ -278,7 +297,7 @@ def bench_sweep(args) -> dict:
         for devices in device_sets:
             for n in (64, 256):
                 kps = np.geomspace(kp / 3, kp * 3, n)
-                first = sweep(cfg, {"controller.kp": kps}, devices=devices)
+                first, again = _kp_sweep(cfg, kps, devices, bump)
                 exes = _compiled(
                     cfg, ("controller.kp",), False, devices, first.summary["chunk_per_device"]
                 )[0]
@@ -294,14 +313,7 @@ def bench_sweep(args) -> dict:
                     "peak_rss_mb": first.summary["peak_memory_mb"],
                     "xla_temp_mb": getattr(mem, "temp_size_in_bytes", 0) / 2**20 if mem else None,
                 }
-                timed[label] = (
-                    n,
-                    lambda kps=kps, devices=devices: (
-                        sweep(
-                            cfg, {"controller.kp": kps * (1 + 1e-6 * next(bump))}, devices=devices
-                        ).table
-                    ),
-                )
+                timed[label] = n, again
         loop_n = 32  # ~1-3 s a pass: shorter passes swing 2x with this VM's load
         compiled = _solve_jit.lower(cfg.params, cfg.options, False).compile()
         params = [
@@ -346,6 +358,138 @@ def bench_sweep(args) -> dict:
                         f"best {solver} sweep on {len(devices)} device(s) vs {label}: "
                         f"{best / r['sims_per_s']:.1f}x"
                     )
+    return rows
+
+
+LSODA_KP = (2e3, 2e4, 256)  # bench lsoda's sweep: K_P [N/m], log spaced
+LSODA_LOOP_EVERY = 4  # numbalsoda's serial loop times every 4th member, scaled to all
+LSODA_TIGHT = {"rtol": 1e-10, "atol": 1e-13, "method": "Radau"}  # the COM errors' yardstick
+
+
+def _lsoda_skipped(args) -> str | None:
+    """Why bench lsoda cannot run here, or None."""
+    missing = [m for m in ("numba", "numbalsoda") if importlib.util.find_spec(m) is None]
+    if missing:
+        return (
+            f"{' and '.join(missing)} not installed: pip install 'jaxphal[lsoda]' "
+            "(numbalsoda builds from source: gfortran, cmake)"
+        )
+    if args.skip_reference:
+        return "--skip-reference (it times the reference's right-hand side)"
+    return None
+
+
+def bench_lsoda(args) -> dict:
+    """jaxphal next to what a researcher who needs no gradients could write: the test
+    suite's reference right-hand side in numba (tests/reference_numba.py) under
+    numbalsoda's LSODA (compiled; finite-difference Jacobian), at the config's
+    tolerances. One warm solve each (timed in rounds), with its max real-COM error [mm]
+    against the SciPy reference at `LSODA_TIGHT`; a 256-member K_P sweep (`LSODA_KP`, one
+    device; jaxphal with the config's solver, Rodas4 by default) against numbalsoda in a
+    serial Python loop (every `LSODA_LOOP_EVERY`-th member, its rate taken as the whole
+    loop's), in sims/s.
+    Skipped, with a line saying why, without numba and numbalsoda (the `lsoda` extra)."""
+    import numpy as np
+
+    from . import simulate
+    from ._config import case_path
+    from ._solve import resolved
+
+    why = _lsoda_skipped(args)
+    if why:
+        print(f"\n== lsoda: skipped: {why}")
+        return {"skipped": why}
+    ref, nb = _reference_module(), _reference_module("reference_numba")
+    extra = {m: importlib.metadata.version(m) for m in ("numba", "numbalsoda")}
+    cfg = load_config(args.config, ["sim.energy=false"])
+    opts = cfg.options
+    solver = resolved(opts, differentiated=False).solver  # Rodas4 unless the config names one
+    ours = f"jaxphal {solver} (simulate)"
+    P = ref.load(case_path(args.config))
+    try:
+        p = nb.pack(P)
+    except ValueError as err:
+        raise ConfigError(f"bench lsoda: {args.config}: {err}") from None
+    tight = ref.simulate(P, **LSODA_TIGHT)
+    com = lambda y: 1e3 * float(np.max(np.abs(np.asarray(y) - tight["real_com"][:, 0])))  # [mm]
+
+    traj = simulate(cfg)  # compiled (or loaded from the cache) here, not timed
+    Y, nfev = nb.simulate(p, opts.rtol, opts.atol, tight["t"])  # numba compiles here
+    rows = {
+        ours: {"steps": int(traj.stats.num_steps), "com_error_mm": com(traj.real_com[:, 0])},
+        "numbalsoda LSODA (numba cfunc)": {
+            "rhs_calls": nfev,
+            "com_error_mm": com(Y[:, nb.REAL_COM]),
+        },
+    }
+    warm = best_of_each(
+        {
+            ours: lambda: simulate(cfg),
+            "numbalsoda LSODA (numba cfunc)": lambda: nb.simulate(
+                p, opts.rtol, opts.atol, tight["t"]
+            ),
+        },
+        args.repeats,
+    )
+    for label, t in warm.items():
+        rows[label]["warm_s"] = t
+    base = rows["numbalsoda LSODA (numba cfunc)"]["warm_s"]
+    print(
+        f"\n== lsoda: {args.config}, t_end = {opts.t_end:g} s, rtol = {opts.rtol:g}, "
+        f"atol = {opts.atol:g}, {len(tight['t'])} saves, best of {args.repeats}; COM error "
+        f"vs the SciPy reference ({LSODA_TIGHT['method']}, rtol = {LSODA_TIGHT['rtol']:g}, "
+        f"atol = {LSODA_TIGHT['atol']:g}); " + ", ".join(f"{m} {v}" for m, v in extra.items())
+    )
+    print(
+        f"{'':38s} {'warm [s]':>10s} {'steps / calls':>14s} {'COM error [mm]':>15s} {'x lsoda':>8s}"
+    )
+    for label, r in rows.items():
+        r["ratio_vs_lsoda"] = r["warm_s"] / base
+        calls = f"{r['steps']} steps" if "steps" in r else f"{r['rhs_calls']} rhs"
+        print(
+            f"{label:38s} {r['warm_s']:10.3f} {calls:>14s} {r['com_error_mm']:15.2e} "
+            f"{r['ratio_vs_lsoda']:7.2f}x"
+        )
+
+    kps = np.geomspace(*LSODA_KP)
+    devices = tuple(jax.devices())[:1]
+    first, again = _kp_sweep(cfg, kps, devices, itertools.count(1))
+    loop = kps[::LSODA_LOOP_EVERY]
+    members = [p.copy() for _ in loop]
+    for q, k in zip(members, loop):
+        q[nb.HEADER : nb.HEADER + P.n] = k
+    sweep_label = f"jaxphal sweep {solver}, 1 dev, {len(kps)} members"
+    loop_label = f"numbalsoda loop ({len(loop)} of {len(kps)}: every {LSODA_LOOP_EVERY}th)"
+    warm = best_of_each(
+        {
+            sweep_label: again,
+            loop_label: lambda: [nb.simulate(q, opts.rtol, opts.atol, tight["t"]) for q in members],
+        },
+        max(2, args.repeats // 2),
+    )
+    rows[sweep_label] = {
+        "sims_per_s": len(kps) / warm[sweep_label],
+        "warm_s": warm[sweep_label],
+        "compile_s": first.summary["compile_s"],
+        "failures": first.summary["failures"],
+    }
+    rows[loop_label] = {"sims_per_s": len(loop) / warm[loop_label], "warm_s": warm[loop_label]}
+    print(
+        f"\n== lsoda sweep: K_P over [{kps[0]:g}, {kps[-1]:g}] N/m, {len(kps)} members, "
+        f"one {devices[0].platform} device, best of {max(2, args.repeats // 2)}"
+    )
+    print(f"{'':52s} {'sims/s':>8s} {'wall [s]':>9s} {'compile [s]':>12s}")
+    for label in (sweep_label, loop_label):
+        r = rows[label]
+        comp = f"{r['compile_s']:.1f}" if "compile_s" in r else "-"
+        print(f"{label:52s} {r['sims_per_s']:8.2f} {r['warm_s']:9.2f} {comp:>12s}")
+    speedup = rows[sweep_label]["sims_per_s"] / rows[loop_label]["sims_per_s"]
+    rows.update(sweep_speedup_vs_lsoda_loop=speedup, versions=extra)
+    print(
+        f"jaxphal / numbalsoda, one solve: {rows[ours]['ratio_vs_lsoda']:.2f}x "
+        f"(target: <= 1.5x); "
+        f"jaxphal sweep vs numbalsoda loop: {speedup:.2f}x (target: >= 3x)"
+    )
     return rows
 
 
@@ -442,6 +586,7 @@ SECTIONS = {
     "finger": bench_finger,
     "grad": bench_grad,
     "sweep": bench_sweep,
+    "lsoda": bench_lsoda,
     "gains": bench_gains,
 }
 SLOW = ("gains",)  # minutes: only with --only
