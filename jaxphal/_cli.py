@@ -483,14 +483,26 @@ def cmd_bench(args) -> int:
     return bench.main(args, {**bench.SECTIONS, "env": bench_env})
 
 
-def cmd_train(args) -> int:
-    import json
+# `jaxphal train` options of --algo ppo only, and their defaults.
+PPO_OPTIONS = dict(
+    num_envs=128, rollout=32, lr=3e-4, hidden=128, checkpoint_every=50, eval_episodes=16
+)
 
+
+def cmd_train(args) -> int:
     from .envs import ENVS
     from .train import ppo
 
     if args.env not in ENVS:
         raise CLIError(f"--env: expected one of {', '.join(sorted(ENVS))}, got {args.env!r}")
+    out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        raise CLIError(f"--out: {out} exists and is not a directory")
+    if args.algo == "sb3":
+        return _train_sb3(args, out)
+    for key, value in PPO_OPTIONS.items():
+        if getattr(args, key) is None:
+            setattr(args, key, value)
     cfg = ppo.PPOConfig(
         env=args.env,
         total_steps=args.steps,
@@ -507,9 +519,6 @@ def cmd_train(args) -> int:
         )
     if args.eval_episodes < 0:
         raise CLIError(f"--eval-episodes: must be >= 0, got {args.eval_episodes}")
-    out = Path(args.out)
-    if out.exists() and not out.is_dir():
-        raise CLIError(f"--out: {out} exists and is not a directory")
     try:
         ppo.train(
             cfg,
@@ -533,6 +542,25 @@ def cmd_train(args) -> int:
     return 0
 
 
+def _train_sb3(args, out: Path) -> int:
+    """`jaxphal train --algo sb3`: SB3's PPO with its defaults (`jaxphal.train.sb3`)."""
+    from .train import sb3
+
+    given = [k for k in (*PPO_OPTIONS, "resume") if getattr(args, k) not in (None, False)]
+    if given:
+        raise CLIError(
+            f"--{given[0].replace('_', '-')}: an option of --algo ppo; "
+            "--algo sb3 trains with SB3's defaults"
+        )
+    try:
+        sb3._sb3()
+    except ImportError as e:
+        raise CLIError(f"--algo sb3: {e}") from None
+    sb3.learn(sb3.SB3Config(args.env, args.steps, args.seed), out, progress=not args.quiet)
+    print(json.dumps({"out": str(out), "model": str(out / "model.zip")}))
+    return 0
+
+
 def cmd_evaluate(args) -> int:
     from .envs import ENVS
     from .files import write_json
@@ -541,27 +569,39 @@ def cmd_evaluate(args) -> int:
 
     if args.episodes <= 0:
         raise CLIError(f"--episodes: must be > 0, got {args.episodes}")
-    models, metas, training = [], [], {}
+    agents, metas, training, first = {}, [], {}, None
     for path in map(Path, args.checkpoint or ()):
-        if not path.is_file() or not path.with_suffix(".json").is_file():
-            raise CLIError(f"--checkpoint: {path} (and {path.with_suffix('.json').name}) not found")
+        sb3 = path.suffix == ".zip"  # an SB3 run's model.zip, else a jaxphal PPO checkpoint
+        meta_path = path.with_name("run.json") if sb3 else path.with_suffix(".json")
+        if not path.is_file() or not meta_path.is_file():
+            raise CLIError(f"--checkpoint: {path} (and {meta_path.name}) not found")
         try:
-            model, meta = _agent.load(path)
-        except Exception as e:  # noqa: BLE001  (a corrupt or foreign file)
+            if sb3:
+                from .train import sb3 as sb3_runs
+
+                model, meta = sb3_runs.load(path)
+                policy, algo, run = sb3_runs.as_policy(model), "sb3_ppo", meta
+            else:
+                model, meta = _agent.load(path)
+                policy, algo = _agent.as_policy(model), "ppo"
+                run = path.with_name("checkpoint.json")  # the whole run (best.json: to its best)
+                run = json.loads(run.read_text()) if run.is_file() else meta
+        except Exception as e:  # noqa: BLE001  (a corrupt or foreign file, SB3 missing)
             raise CLIError(f"--checkpoint: {path}: cannot load ({type(e).__name__}: {e})") from None
-        if metas and meta["ppo"]["env"] != metas[0]["ppo"]["env"]:
+        env_name = meta["sb3" if sb3 else "ppo"]["env"]
+        first = first or (path, env_name)
+        if env_name != first[1]:
             raise CLIError(
-                f"--checkpoint: {path} was trained on {meta['ppo']['env']}, "
-                f"{args.checkpoint[0]} on {metas[0]['ppo']['env']}: one env per evaluation"
+                f"--checkpoint: {path} was trained on {env_name}, "
+                f"{first[0]} on {first[1]}: one env per evaluation"
             )
-        models.append(model)
-        metas.append(meta)
-        run = path.with_name("checkpoint.json")  # the whole run's history (best.json: to its best)
-        last = (json.loads(run.read_text()) if run.is_file() else meta)["history"][-1]
-        training.setdefault("ppo", {"wall_s": [], "env_steps": []})
-        training["ppo"]["wall_s"].append(last["wall_s"])
-        training["ppo"]["env_steps"].append(last["env_steps"])
-    name = args.env or (metas[0]["ppo"]["env"] if metas else None)
+        agents.setdefault(algo, []).append(policy)
+        if not sb3:
+            metas.append(meta)
+        cost = training.setdefault(algo, {"wall_s": [], "env_steps": []})
+        cost["wall_s"].append(run["history"][-1]["wall_s"])
+        cost["env_steps"].append(run["history"][-1]["env_steps"])
+    name = args.env or (first[1] if first else None)
     if name is None:
         raise CLIError("--env: required without --checkpoint")
     if name not in ENVS:
@@ -569,7 +609,6 @@ def cmd_evaluate(args) -> int:
     if args.curve and not metas:
         raise CLIError("--curve: needs --checkpoint")
     env = ENVS[name]()
-    agents = {"ppo": [_agent.as_policy(m) for m in models]} if models else {}
     rows = evaluate(env, env.default_params, agents, args.episodes, args.seed, training=training)
     print_table(rows, f"{name}: {args.episodes} episodes, seed {args.seed}")
     if args.json:
@@ -825,14 +864,22 @@ def build_parser() -> argparse.ArgumentParser:
         help="PhalangeTrack, PhalangeReach, FingerPose, FingerReach or FingerTrack",
     )
     p.add_argument("--out", required=True, metavar="DIR", help="output directory, e.g. runs/track")
+    p.add_argument(
+        "--algo",
+        choices=("ppo", "sb3"),
+        default="ppo",
+        help="ppo: jaxphal's PPO on the JAX-native env (the options below); sb3: "
+        "Stable-Baselines3's PPO with its defaults on the Gymnasium env (the sb3 extra), "
+        "DIR gets model.zip and run.json",
+    )
     p.add_argument("--steps", type=_positive(int), default=3_000_000, help="total env steps")
-    p.add_argument("--num-envs", type=_positive(int), default=128)
-    p.add_argument("--rollout", type=_positive(int), default=32, help="steps per env per iteration")
-    p.add_argument("--lr", type=_positive(float), default=3e-4)
-    p.add_argument("--hidden", type=_positive(int), default=128)
+    p.add_argument("--num-envs", type=_positive(int), help="default 128")
+    p.add_argument("--rollout", type=_positive(int), help="steps per env per iteration (32)")
+    p.add_argument("--lr", type=_positive(float), help="default 3e-4")
+    p.add_argument("--hidden", type=_positive(int), help="default 128")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--checkpoint-every", type=_positive(int), default=50, metavar="ITERS")
-    p.add_argument("--eval-episodes", type=int, default=16, help="0: skip the final evaluation")
+    p.add_argument("--checkpoint-every", type=_positive(int), metavar="ITERS", help="default 50")
+    p.add_argument("--eval-episodes", type=int, help="default 16; 0: skip the final evaluation")
     p.add_argument("--resume", action="store_true", help="continue from DIR/checkpoint.eqx")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_train)
@@ -849,8 +896,8 @@ def build_parser() -> argparse.ArgumentParser:
         "--checkpoint",
         metavar="FILE",
         nargs="+",
-        help="checkpoint.eqx or best.eqx from `jaxphal train`, one per training seed "
-        "(omit: baselines only)",
+        help="checkpoint.eqx or best.eqx from `jaxphal train`, or model.zip from `jaxphal "
+        "train --algo sb3`, one per training seed (omit: baselines only)",
     )
     p.add_argument("--env", help="env (default: the checkpoint's)")
     p.add_argument("--episodes", type=int, default=16)

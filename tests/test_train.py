@@ -258,3 +258,50 @@ def test_scores_stack_one_row_per_seed():
         assert got["two"][k].shape == (2, 3)
         np.testing.assert_array_equal(got["two"][k][0], got["zero"][k][0])
         np.testing.assert_array_equal(got["two"][k][1], got["pretension"][k][0])
+
+
+def test_sb3_options_and_missing_sb3_are_one_line_errors(tmp_path):
+    """--algo sb3 refuses jaxphal-PPO options, and names the extra when SB3 is missing
+    (a stub package that fails to import stands in for an environment without it)."""
+    r = _cli("train", "--algo", "sb3", "--out", str(tmp_path / "a"), "--num-envs", "8")
+    assert r.returncode == 2 and "Traceback" not in r.stderr
+    assert "--num-envs: an option of --algo ppo" in r.stderr, r.stderr
+    stub = tmp_path / "stub" / "stable_baselines3"
+    stub.mkdir(parents=True)
+    (stub / "__init__.py").write_text("raise ImportError('no stable_baselines3 here')\n")
+    r = subprocess.run(
+        [sys.executable, "-m", "jaxphal", "train", "--algo", "sb3", "--out", str(tmp_path / "b")],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=300,
+        env={**__import__("os").environ, "PYTHONPATH": str(stub.parent)},
+    )
+    assert r.returncode == 2 and "Traceback" not in r.stderr
+    assert "pip install 'jaxphal[sb3]'" in r.stderr and len(r.stderr.strip().splitlines()) == 1
+
+
+def test_sb3_policy_in_a_rollout_acts_as_in_the_gymnasium_env():
+    """An SB3 model scored through `sb3.as_policy` inside the functional env takes the
+    steps it takes in the Gymnasium env: the same observations for 30 steps from the
+    same start (an untrained PPO; its deterministic action)."""
+    pytest.importorskip("stable_baselines3", reason="the sb3 extra is not installed")
+    import gymnasium as gym
+    from stable_baselines3 import PPO
+
+    from jaxphal.train import sb3
+
+    genv = gym.make("jaxphal/PhalangeTrack-v0")
+    model = PPO("MlpPolicy", genv, seed=0, device="cpu")
+    obs, _ = genv.reset(seed=3)
+    fenv, params = genv.unwrapped.env, genv.unwrapped.params
+    state = genv.unwrapped.state
+    pol = sb3.as_policy(model)
+    step = jax.jit(
+        lambda s, o: fenv.step_env(None, s, pol.act(None, (), o, s, params)[0], params)[:2]
+    )
+    fobs = fenv.observe(state, params)
+    for _ in range(30):
+        np.testing.assert_array_equal(obs, np.asarray(fobs, np.float32))
+        obs, *_ = genv.step(model.predict(obs, deterministic=True)[0])
+        fobs, state = step(state, fobs)
