@@ -755,3 +755,21 @@ def test_randomisation_draws_within_ranges_per_episode(track, run_variant):
     ep = _env.plant_physics(s0, params)
     np.testing.assert_allclose(np.asarray(ep.mtu.kse), float(m.kse) * np.asarray(s0.draw.kse))
     assert np.isfinite(np.asarray(obs)).all() and not np.asarray(te).any()
+
+
+@pytest.mark.parametrize(
+    "task",
+    [pytest.param(t, marks=pytest.mark.slow) if t.startswith("Finger") else t for t in envs.IDS],
+)
+def test_sb3_env_checker_passes_without_warnings(task):
+    """Stable-Baselines3's `check_env` on every id, its warnings as errors (skipped
+    without the sb3 extra)."""
+    pytest.importorskip("stable_baselines3", reason="the sb3 extra is not installed")
+    import warnings
+
+    from stable_baselines3.common.env_checker import check_env
+
+    env = gym.make(envs.IDS[task])
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        check_env(env.unwrapped, warn=True)
