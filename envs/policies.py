@@ -11,7 +11,10 @@ phalange at its tip, the finger at its joints), and one PD muscle-tendon control
 MTU, F_CF,i = max(0, K_P eps_i + R_D eps_i' + F_PT) with eps_i = (real - virtual)
 tendon length (eq. 17; the integral of eps_i' from equal lengths). It reads the real
 tendon lengths and rates (what the observation scales), and the plan from the env
-state (the CNS knows what it intends). The paper's gains need a control
+state (the CNS knows what it intends). On a drawn plant (`EnvParams.randomise`) its
+virtual phalange keeps the nominal physics, and it subtracts the start's difference
+between the drawn and the nominal tendon lengths (a CNS calibrated to its body's rest
+lengths, not to its masses or tendons). The paper's gains need a control
 interval of 1 ms or less: K_P = 6.7e3 N/m closes a loop of ~500 rad/s through the free
 joint, which a 10 ms zero-order hold destabilises (see the README).
 """
@@ -94,8 +97,12 @@ def pd_cns(kp=None, rd=None, n_sub: int = 1) -> Policy:
         k_p = ctl.kp if kp is None else kp
         r_d = ctl.rd if rd is None else rd
         r = phys.readout(s.plant, _env.plant_physics(s, params))  # the real tendons
+        # Calibrated at the start: a drawn plant's tendons (EnvParams.randomise) start
+        # longer or shorter than the nominal ones by this much (zero for the nominal).
+        offset = s.rest_length - phys.readout(params.plant0, ph).length
         v_len, v_rate = phys.virtual_tendons(ps.virtual, ph)
-        f_cf = k_p * (r.length - v_len) + r_d * (r.length_rate - v_rate) + ctl.pretension
+        eps = r.length - offset - v_len
+        f_cf = k_p * eps + r_d * (r.length_rate - v_rate) + ctl.pretension
         f_cf = jnp.maximum(f_cf, 0.0)
         cmd = lambda t: _command(s.task, t, ph)  # noqa: E731
         virtual = phys.advance_virtual(ps.virtual, cmd, ps.t, ph, params.dt, n_sub)

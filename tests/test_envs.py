@@ -773,3 +773,17 @@ def test_sb3_env_checker_passes_without_warnings(task):
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         check_env(env.unwrapped, warn=True)
+
+
+def test_pd_cns_on_a_drawn_plant_starts_at_the_pretension(track):
+    """The PD CNS calibrates to a drawn plant's rest lengths: its first command is the
+    pre-tension on every MTU as on the nominal plant, though the drawn attachment points
+    (up to 1 mm) change the tendon lengths by far more than F_PT / K_P (0.1 mm)."""
+    params = track.make_params(randomise={"attachment": 1e-3})
+    _, s = track.reset(jax.random.PRNGKey(0), params)
+    nominal = phys.readout(params.plant0, params.physics).length
+    assert np.abs(np.asarray(s.rest_length - nominal)).max() > 2e-4
+    cns = policies.pd_cns()
+    a, _ = jax.jit(cns.act)(None, cns.init(params), None, s, params)
+    f_pt = float(params.physics.controller.pretension)
+    np.testing.assert_allclose(np.asarray(a) * float(params.f_max), f_pt, rtol=0.01)
