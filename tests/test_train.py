@@ -244,6 +244,7 @@ def test_a_single_policy_is_one_seed():
     assert rows["one"]["seeds"] == 1 and rows["one"]["episodes"] == 3
     assert rows["one"]["return_mean"] == rows["pretension"]["return_mean"]
     assert rows["one"]["return_ci"] == rows["pretension"]["return_ci"]
+    assert rows["one"]["return_per_seed"] == [rows["one"]["return_mean"]]
 
 
 @pytest.mark.slow
@@ -305,3 +306,24 @@ def test_sb3_policy_in_a_rollout_acts_as_in_the_gymnasium_env():
         np.testing.assert_array_equal(obs, np.asarray(fobs, np.float32))
         obs, *_ = genv.step(model.predict(obs, deterministic=True)[0])
         fobs, state = step(state, fobs)
+
+
+@pytest.mark.slow
+def test_sb3_ppo_defaults_learn_the_tracking_task(tmp_path):
+    """The README's reference point: SB3's PPO with its default hyper-parameters, 100k
+    env steps on PhalangeTrack (~7 min here), ends with a third of the zero policy's and
+    random's cost on 16 fixed episodes, and without a termination in most of them.
+    (Skipped without the sb3 extra.)"""
+    pytest.importorskip("stable_baselines3", reason="the sb3 extra is not installed")
+    from jaxphal.train import sb3
+
+    sb3.learn(sb3.SB3Config("PhalangeTrack", 100_000, 0), tmp_path, progress=False)
+    model, run = sb3.load(tmp_path / "model.zip")
+    assert run["history"][-1]["env_steps"] >= 100_000
+    env = envs.PhalangeTrack()
+    rows = evaluate(
+        env, env.default_params, {"sb3": sb3.as_policy(model)}, 16, baselines=("zero", "random")
+    )
+    ret = rows["sb3"]["return_mean"]
+    assert ret > rows["zero"]["return_mean"] / 3 and ret > rows["random"]["return_mean"] / 3, rows
+    assert rows["sb3"]["terminated_mean"] <= 0.25, rows

@@ -56,14 +56,16 @@ def bootstrap_ci(x, level: float = LEVEL, resamples: int = 10_000, seed: int = 0
 
 def summarise(scored: dict, training: dict | None = None) -> dict:
     """{policy: row}: for each measure of `scores` its mean and 95 % interval
-    (`<measure>_mean`, `<measure>_ci`), seeds, episodes; `training` adds
-    {policy: {"wall_s": [...], "env_steps": [...]}} per seed."""
+    (`<measure>_mean`, `<measure>_ci`) and each seed's mean (`<measure>_per_seed`),
+    seeds, episodes; `training` adds {policy: {"wall_s": [...], "env_steps": [...]}}
+    per seed."""
     rows = {}
     for name, measures in scored.items():
         row = {"seeds": measures["return"].shape[0], "episodes": measures["return"].shape[1]}
         for k, x in measures.items():
             row[f"{k}_mean"] = float(x.mean())
             row[f"{k}_ci"] = bootstrap_ci(x)
+            row[f"{k}_per_seed"] = x.mean(axis=1).tolist()
         row.update((training or {}).get(name, {}))
         rows[name] = row
     return rows
