@@ -835,7 +835,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--only",
         metavar="SECTIONS",
-        help="comma-separated sections: startup, simulate, grad, sweep, env (default: "
+        help="comma-separated sections: startup, simulate, finger, grad, sweep, lsoda "
+        "(against numba + numbalsoda: the lsoda extra; skipped without it), env (default: "
         "these), gains (the gain range of every case: tens of minutes)",
     )
     p.add_argument("--json", metavar="FILE", help="also write the numbers as JSON")
