@@ -1,5 +1,5 @@
 """PPO on the functional env: a short run learns, checkpoints reload, the CLIs refuse
-bad input in one line."""
+bad input in one line. (The short run and what uses it are in the slow suite: CI time.)"""
 
 from __future__ import annotations
 
@@ -30,6 +30,7 @@ def short_run(tmp_path_factory):
     return cfg, out, result
 
 
+@pytest.mark.slow  # CI time: the short PPO run (or two rollouts) costs minutes
 def test_short_training_improves_return(short_run):
     """100 iterations (205k env steps): the episode return of the last 10 iterations is
     far above that of the first 10 (which terminate or wander: tens to hundreds). (With
@@ -44,6 +45,7 @@ def test_short_training_improves_return(short_run):
     assert (out / "metrics.csv").read_text().count("\n") == len(result["history"]) + 1
 
 
+@pytest.mark.slow  # CI time: the short PPO run (or two rollouts) costs minutes
 def test_checkpoint_reloads(short_run):
     cfg, out, result = short_run
     model, meta = _agent.load(out / "checkpoint.eqx")
@@ -62,6 +64,7 @@ def test_checkpoint_reloads(short_run):
     assert np.array_equal(np.asarray(act(model, obs)), np.asarray(act(result["model"], obs)))
 
 
+@pytest.mark.slow  # CI time: the short PPO run (or two rollouts) costs minutes
 def test_best_policy_is_kept(short_run):
     """best.eqx holds the highest of the periodic scorings (mean action on fixed
     episodes, seed + 1), and scoring it again gives that return."""
@@ -81,6 +84,7 @@ def test_best_policy_is_kept(short_run):
     np.testing.assert_allclose(float(np.mean(again)), max(scored), rtol=1e-9)
 
 
+@pytest.mark.slow  # CI time: the short PPO run (or two rollouts) costs minutes
 def test_resume_continues(short_run, tmp_path):
     """--resume restores weights, optimiser and iteration count and runs the rest."""
     cfg, out, _ = short_run
@@ -227,6 +231,7 @@ def test_bootstrap_counts_the_spread_between_seeds():
     assert bootstrap_ci(np.full((5, 64), 2.5)) == (2.5, 2.5)
 
 
+@pytest.mark.slow  # CI time: the short PPO run (or two rollouts) costs minutes
 def test_evaluate_refuses_checkpoints_of_different_envs(short_run, tmp_path):
     _, out, _ = short_run
     other = tmp_path / "reach.eqx"
@@ -240,6 +245,7 @@ def test_evaluate_refuses_checkpoints_of_different_envs(short_run, tmp_path):
     assert len(r.stderr.strip().splitlines()) == 1, r.stderr
 
 
+@pytest.mark.slow  # CI time: the short PPO run (or two rollouts) costs minutes
 def test_a_single_policy_is_one_seed():
     """A policy given alone is one seed, scored on the episodes its baseline twin gets
     (0.1 s episodes, to stay cheap)."""
