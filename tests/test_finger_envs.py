@@ -16,6 +16,10 @@ from scipy.spatial.transform import Rotation
 from jaxphal import envs
 from jaxphal import plant as phys
 from jaxphal.envs import _finger_tasks as ft
+
+# CI time: every finger env compiles its 81-state plant (20-35 s each); the whole file
+# runs in the slow suite.
+pytestmark = pytest.mark.slow
 from jaxphal.envs import policies
 
 FINGER = ("FingerPose", "FingerReach", "FingerTrack")
