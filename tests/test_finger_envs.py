@@ -16,11 +16,11 @@ from scipy.spatial.transform import Rotation
 from jaxphal import envs
 from jaxphal import plant as phys
 from jaxphal.envs import _finger_tasks as ft
+from jaxphal.envs import policies
 
 # CI time: every finger env compiles its 81-state plant (20-35 s each); the whole file
 # runs in the slow suite.
 pytestmark = pytest.mark.slow
-from jaxphal.envs import policies
 
 FINGER = ("FingerPose", "FingerReach", "FingerTrack")
 # The PD CNS (the finger config's K_P = 6.7e3 N/m, R_D = 20 N s/m at 1 ms control)
