@@ -926,10 +926,22 @@ class _Parser(argparse.ArgumentParser):
         raise SystemExit(EXIT_USAGE)
 
 
+def one_thread_pool(args) -> None:
+    """``PJRT_NPROC=1`` (XLA's CPU thread pool with one thread) unless it is set, for a
+    command on one CPU device (every command but a sweep or bench on several): a solve
+    or an env step is a long chain of small ops, and handing them to pool threads on
+    other cores cost more than they saved (docs/performance.md, "One thread"). Takes
+    effect only before JAX's CPU backend starts; GPUs are unaffected."""
+    devices = getattr(args, "cpu_devices", None)
+    if devices == 1 or (devices is None and args.func is not cmd_bench):
+        os.environ.setdefault("PJRT_NPROC", "1")
+
+
 def main(argv: list[str] | None = None) -> int:
     if "equinox" not in sys.modules:  # runtime checks as NaN + result codes: cacheable
         os.environ.setdefault("EQX_ON_ERROR", "nan")
     args = build_parser().parse_args(argv)
+    one_thread_pool(args)
     from equinox import EquinoxRuntimeError
 
     from ._config import ConfigError

@@ -275,6 +275,7 @@ def causal_blocks(state0: State):
     return (n_cns, n_cns + flat_parts[1].size), block_field
 
 
+@eqx.filter_jit
 def solve(
     params: Params,
     options: Options,
@@ -287,8 +288,10 @@ def solve(
 ) -> Trajectory:
     """Integrate the model from rest over [0, t_end] and sample it every `save_dt`.
 
-    Pure and jit-/vmap-/grad-compatible. With `throw=True` a failed solve raises at run
-    time (`eqx.error_if`); with `throw=False` the failure is reported in
+    Pure and jit-/vmap-/grad-compatible, and compiled once per `options` and structure
+    of `params` (`eqx.filter_jit`: the field is a fresh closure on every call, so without
+    it each call from Python compiled again, ~15 s). With `throw=True` a failed solve
+    raises at run time (`eqx.error_if`); with `throw=False` the failure is reported in
     `trajectory.stats.result` and the states after it are non-finite.
     `batching` picks how a vmapped solve runs its linear algebra (`jaxphal._linalg`):
     "vmap" (default, differentiable), "cpu" (vectorised solves, for CPU sweeps) or

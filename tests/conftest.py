@@ -14,8 +14,13 @@ import pytest
 import jaxphal as jp
 
 jax.config.update("jax_enable_x64", True)
-# Compiled programs go to a cache of this session's own, never the user's.
-os.environ["JAXPHAL_CACHE_DIR"] = tempfile.mkdtemp(prefix="jaxphal-test-cache-")
+# Compiled programs go to a cache of this test session's own, never the user's: made by
+# the xdist controller (or a lone process), shared by the workers, which inherit it.
+_SESSION_CACHE = os.environ.get("JAXPHAL_TEST_SESSION_CACHE")
+if not _SESSION_CACHE or "PYTEST_XDIST_WORKER" not in os.environ:
+    _SESSION_CACHE = tempfile.mkdtemp(prefix="jaxphal-test-cache-")
+    os.environ["JAXPHAL_TEST_SESSION_CACHE"] = _SESSION_CACHE
+os.environ["JAXPHAL_CACHE_DIR"] = _SESSION_CACHE
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 CONFIGS = ROOT / "configs"
@@ -74,3 +79,13 @@ def no_compile(monkeypatch):
         raise AssertionError("compiled before the grid was checked")
 
     monkeypatch.setattr(_sweep, "_compiled", refuse)
+
+
+# The heaviest files first: `--dist loadfile` hands files out in collection order, and a
+# heavy file handed out last runs alone on one worker while the other has finished.
+_HEAVY_FIRST = ("test_gradients.py", "test_chain.py", "test_envs.py", "test_wheel.py")
+
+
+def pytest_collection_modifyitems(items):
+    rank = {name: i for i, name in enumerate(_HEAVY_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable within a file

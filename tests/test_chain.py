@@ -38,9 +38,14 @@ def finger(case: str = "finger"):
     return jax.tree_util.tree_map(np.asarray, jp.simulate(jp.load_config(config_path(case))))
 
 
+# The grasp in the CI suite; tap and circumduction (about 30 s each) in the slow suite.
 @pytest.mark.parametrize(
     "case, track_mm",
-    [("finger", TRACK_MM), ("finger_tap", TRACK_MM), ("finger_circumduction", TRACK_JUMP_MM)],
+    [
+        ("finger", TRACK_MM),
+        pytest.param("finger_tap", TRACK_MM, marks=pytest.mark.slow),
+        pytest.param("finger_circumduction", TRACK_JUMP_MM, marks=pytest.mark.slow),
+    ],
 )
 def test_finger_tracks_its_joint_paths_and_closes_the_energy_balance(case, track_mm):
     traj = finger(case)

@@ -226,15 +226,19 @@ def test_paper_episode_length_at_1ms(track):
     assert float(t[59_999]) == 60.0
 
 
-def test_spaces_follow_the_physics():
+# The finger tasks' resets compile for about 10 s each: in the slow suite.
+@pytest.mark.parametrize(
+    "task",
+    [t if t.startswith("Phalange") else pytest.param(t, marks=pytest.mark.slow) for t in envs.ENVS],
+)
+def test_spaces_follow_the_physics(task):
     """num_actions and obs_size are the physics' MTU count and what observe returns; a
     physics with another MTU count than the env's config is refused."""
-    for cls in envs.ENVS.values():
-        env = cls()
-        params = env.default_params
-        assert env.num_actions == params.physics.n_mtu
-        obs, s = env.reset(jax.random.PRNGKey(0), params)
-        assert obs.shape == (env.obs_size,) and s.last_action.shape == (env.num_actions,)
+    env = envs.ENVS[task]()
+    params = env.default_params
+    assert env.num_actions == params.physics.n_mtu
+    obs, s = env.reset(jax.random.PRNGKey(0), params)
+    assert obs.shape == (env.obs_size,) and s.last_action.shape == (env.num_actions,)
     assert envs.OBS_SIZE == envs.PhalangeTrack().obs_size == 31 + 4 * 4
     physics = envs.PhalangeTrack().default_params.physics
     three = eqx.tree_at(

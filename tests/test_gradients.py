@@ -78,7 +78,11 @@ def _log_gains(points):
     return [jnp.log(jnp.array(p, dtype=float)) for p in points]
 
 
-@pytest.mark.parametrize("case", ["flexion", "adduction", "circumduction"])
+# flexion in the CI suite; the other cases (about a minute each) in the slow suite.
+@pytest.mark.parametrize(
+    "case",
+    ["flexion", *(pytest.param(c, marks=pytest.mark.slow) for c in ("adduction", "circumduction"))],
+)
 def test_gain_gradients_match_finite_differences_at_reference(case):
     cfg = jp.load_config(config_path(case))
     _check_against_fd(case, _log_gains([(cfg.params.controller.kp, cfg.params.controller.rd)]))

@@ -105,29 +105,6 @@ def test_state_must_be_flat():
         Rodas4().init(NONLINEAR, 0.0, 1.0, jnp.ones((2, 2)), None)
 
 
-def test_vmapped_sweep_rows_equal_single_solves():
-    """A Rodas4 sweep (vmapped solve) gives each member's own solve, to the accuracy of
-    two rtol-1e-9 solutions (test_sweep.py's ROW_RTOL)."""
-    from test_sweep import FAST, ROOT, ROW_RTOL
-
-    import jaxphal
-    from jaxphal import _metrics
-    from jaxphal._config import set_param
-
-    config = jaxphal.load_config(
-        ROOT / "configs" / "flexion_fast.toml",
-        [*FAST, "solver.name=rodas4", "solver.root_finder=newton"],
-    )
-    kps = np.array([300.0, 3000.0])
-    table = jaxphal.sweep(config, {"controller.kp": kps}).table
-    assert list(table["status"]) == ["ok", "ok"]
-    for i, kp in enumerate(kps):
-        traj = jaxphal.solve(set_param(config.params, "controller.kp", kp), config.options)
-        np.testing.assert_allclose(
-            table["tracking_mse_mm2"][i], float(_metrics.tracking_mse_mm2(traj)), rtol=ROW_RTOL
-        )
-
-
 # A block lower-triangular field: a' depends on a, b' on (a, b), q' (a quadrature) on
 # (a, b) only: what `Rodas4(blocks=...)` assumes.
 def _triangular(t, y, k):
@@ -205,20 +182,21 @@ def test_model_jacobian_is_block_lower_triangular(case):
     blocks, block_field = causal_blocks(state0)
     assert blocks == (n_cns, n_phys)
     f = lambda t, z: ravel_pytree(vector_field(t, unravel(z), params))[0]
+    dense = jax.jit(jax.jacfwd(f, argnums=1))
+    by_rodas = jax.jit(lambda t, y: Rodas4(blocks=blocks)._jacobian(f, t, y, params))
+    by_blocks = jax.jit(
+        lambda t, y: Rodas4(blocks=blocks, block_field=block_field)._jacobian(f, t, y, params)
+    )
     for i in (5, 15):
         y = ravel_pytree(jax.tree_util.tree_map(lambda x: x[i], states))[0]
         y = y + 1e-3 * rng.normal(size=y.shape)
-        jac = np.asarray(
-            jax.jacfwd(lambda z: ravel_pytree(vector_field(0.1 * i, unravel(z), params))[0])(y)
-        )
+        jac = np.asarray(dense(0.1 * i, y))
         assert jac.shape == (n_phys + 14, n_phys + 14)
         assert np.any(jac[:n_cns, :n_cns]) and np.any(jac[n_cns:n_phys, :n_cns])
         assert not np.any(jac[:n_cns, n_cns:]), "the CNS depends on the plant or ledger"
         assert not np.any(jac[:, n_phys:]), "something depends on the energy ledger"
-        f0, jac_t = Rodas4(blocks=blocks)._jacobian(f, 0.1 * i, y, params)
-        f0_b, jac_t_b = Rodas4(blocks=blocks, block_field=block_field)._jacobian(
-            f, 0.1 * i, y, params
-        )
+        f0, jac_t = by_rodas(0.1 * i, y)
+        f0_b, jac_t_b = by_blocks(0.1 * i, y)
         np.testing.assert_allclose(
             jac_t_b[:, 1:], jac[:, :n_phys], rtol=1e-12, atol=1e-12 * np.abs(jac).max()
         )

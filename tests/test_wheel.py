@@ -17,7 +17,8 @@ ROOT = Path(__file__).resolve().parent.parent
 STEP_BOTH_IDS = """
 import gymnasium as gym
 import jaxphal
-for env_id in jaxphal.GYM_IDS:
+assert set(jaxphal.GYM_IDS) <= set(gym.registry)
+for env_id in ("jaxphal/PhalangeTrack-v0", "jaxphal/PhalangeReach-v0"):  # finger envs: slow suite
     env = gym.make(env_id)
     obs, _ = env.reset(seed=0)
     obs, reward, term, trunc, info = env.step(env.action_space.sample())
