@@ -387,6 +387,7 @@ def test_one_segment_as_a_list_is_the_paper_phalange():
     assert int(a.stats.num_steps) == int(b.stats.num_steps)
 
 
+@pytest.mark.slow  # ~1 min: two finger compiles; jit and vmap on the phalange are in CI
 def test_jit_and_vmap_compose_on_the_finger():
     """A jitted, vmapped batch of finger solves over K_P gives each member its own
     answer, that of a solve on its own to the solver's accuracy (rtol 1e-6: the batched
