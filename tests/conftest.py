@@ -81,9 +81,24 @@ def no_compile(monkeypatch):
     monkeypatch.setattr(_sweep, "_compiled", refuse)
 
 
-# The heaviest files first: `--dist loadfile` hands files out in collection order, and a
-# heavy file handed out last runs alone on one worker while the other has finished.
-_HEAVY_FIRST = ("test_gradients.py", "test_chain.py", "test_envs.py", "test_wheel.py")
+# Files by their measured CI time, heaviest first: `--dist loadfile` hands files out in
+# collection order, and a heavy file handed out last runs alone on one worker while the
+# other has finished.
+_HEAVY_FIRST = (
+    "test_gradients.py",
+    "test_envs.py",
+    "test_reference.py",
+    "test_chain.py",
+    "test_sweep.py",
+    "test_cli.py",
+    "test_transforms.py",
+    "test_wheel.py",
+    "test_rosenbrock.py",
+    "test_invariants.py",
+    "test_cache.py",
+    "test_train.py",
+    "test_paper.py",
+)
 
 
 def pytest_collection_modifyitems(items):

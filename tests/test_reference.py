@@ -88,7 +88,8 @@ def test_tension_only_rule_bites_and_matches_reference():
     assert np.abs(ours.real_com - ref["real_com"]).max() * 1e3 < COM_TOL_MM
 
 
-@pytest.mark.parametrize("case", ["flexion", "adduction"])
+# flexion in the CI suite, adduction in the slow suite.
+@pytest.mark.parametrize("case", ["flexion", pytest.param("adduction", marks=pytest.mark.slow)])
 def test_kvaerno5_matches_reference(case):
     """The solver of differentiated solves (the shipped `auto` gives Rodas4 to the forward
     ones tested above), with the configs' chord stage solves, at the same tolerances."""
