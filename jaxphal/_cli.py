@@ -927,13 +927,14 @@ class _Parser(argparse.ArgumentParser):
 
 
 def one_thread_pool(args) -> None:
-    """``PJRT_NPROC=1`` (XLA's CPU thread pool with one thread) unless it is set, for a
-    command on one CPU device (every command but a sweep or bench on several): a solve
-    or an env step is a long chain of small ops, and handing them to pool threads on
-    other cores cost more than they saved (docs/performance.md, "One thread"). Takes
+    """``PJRT_NPROC=1`` (XLA's CPU thread pool with one thread) unless it is set, for the
+    commands that run single solves (simulate, grad, tune, sensitivity) and for a bench
+    on one CPU device: a solve is a long chain of small ops, and handing them to pool
+    threads on other cores cost more than they saved (docs/performance.md, "One
+    thread"). Batched work (sweeps, PPO) keeps JAX's pool: not measured to gain. Takes
     effect only before JAX's CPU backend starts; GPUs are unaffected."""
-    devices = getattr(args, "cpu_devices", None)
-    if devices == 1 or (devices is None and args.func is not cmd_bench):
+    single = (cmd_simulate, cmd_grad, cmd_tune, cmd_sensitivity)
+    if args.func in single or (args.func is cmd_bench and args.cpu_devices == 1):
         os.environ.setdefault("PJRT_NPROC", "1")
 
 
