@@ -82,6 +82,7 @@ def test_simulate_finger_writes_its_outputs_and_figures(tmp_path, capsys):
     assert figures == set(FIGURE_FILES)
 
 
+@pytest.mark.slow  # CI time (~35 s); the finger's simulate and the phalange's sweep stay in CI
 def test_sweep_on_the_finger_reports_joint_angle_errors(tmp_path):
     """A sweep over a gain and a moment arm (a via point's coordinate) of a chain with
     joint paths: no desired tip, so the joint-angle error takes the tip error's column

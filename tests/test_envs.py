@@ -76,10 +76,10 @@ def test_non_finite_action_raises(bad):
     env.reset(seed=0)
     with pytest.raises(ValueError, match="finite"):
         env.step(np.array([0.1, bad, 0.1, 0.1]))
-    venv = envs.PhalangeVectorEnv(2)
+    venv = envs.PhalangeVectorEnv(3)  # (the size of the vector test's: one compile)
     venv.reset(seed=0)
     with pytest.raises(ValueError, match="finite"):
-        venv.step(np.array([[0.1] * 4, [0.1, 0.1, bad, 0.1]]))
+        venv.step(np.array([[0.1] * 4, [0.1, 0.1, bad, 0.1], [0.1] * 4]))
 
 
 def test_out_of_range_actions_are_clipped():
@@ -627,19 +627,30 @@ def test_gymnax_adapter_runs_in_gymnax_wrappers():
 # ---------------------------------------------------------------- variants (EnvParams)
 
 
+# The options on the phalange in CI and on the finger (its 81-state plant compiles for
+# ~30 s) in the slow suite: the same code, over n MTUs and N segments.
+@pytest.fixture(
+    scope="module",
+    params=["PhalangeTrack", pytest.param("FingerTrack", marks=pytest.mark.slow)],
+)
+def variant_env(request):
+    return getattr(envs, request.param)()
+
+
 @pytest.fixture(scope="module")
-def run_variant(track):
+def run_variant(variant_env):
     """(obs (T+1, obs), start state, states (T,), terminated (T,)) of the steps of
-    `actions` (T, 4) from the reset of `key` under `params`: one compiled program for
+    `actions` (T, n) from the reset of `key` under `params`: one compiled program for
     every variant (T = 40 throughout)."""
+    env = variant_env
 
     @jax.jit
     def run(params, key, actions):
-        obs, s = track.reset(key, params)
+        obs, s = env.reset(key, params)
 
         def body(s, xs):
             k, a = xs
-            o, s, _, te, *_ = track.step_env(k, s, a, params)
+            o, s, _, te, *_ = env.step_env(k, s, a, params)
             return s, (o, s, te)
 
         keys = jax.random.split(jax.random.fold_in(key, 7), actions.shape[0])
@@ -649,21 +660,30 @@ def run_variant(track):
     return run
 
 
-def _actions(n=40, seed=0):
-    return jnp.asarray(np.random.default_rng(seed).uniform(0.05, 0.2, (n, 4)))
+def _n_mtu(env):
+    return env.default_params.physics.n_mtu
 
 
-def test_variants_are_off_by_default(track, run_variant):
+def _actions(env, n=40, seed=0):
+    return jnp.asarray(np.random.default_rng(seed).uniform(0.05, 0.2, (n, _n_mtu(env))))
+
+
+def _sensory(state):
+    """The sensory blocks of the observation (those the delay and the noise act on)."""
+    return slice(0, state.sensed.shape[-1])
+
+
+def test_variants_are_off_by_default(variant_env, run_variant):
     """Default params draw nothing: the episode's physics is the nominal one, value for
     value, and the observation is the plant's own (as `observe` read it before)."""
     from jaxphal.envs import _env
 
-    params = track.default_params
-    obs, s0, ss, _ = run_variant(params, jax.random.PRNGKey(3), _actions())
+    params = variant_env.default_params
+    obs, s0, ss, _ = run_variant(params, jax.random.PRNGKey(3), _actions(variant_env))
     nominal = jax.tree_util.tree_leaves(params.physics)
     episode = jax.tree_util.tree_leaves(_env.plant_physics(s0, params))
     assert all(np.array_equal(np.broadcast_to(a, np.shape(b)), b) for a, b in zip(nominal, episode))
-    at = _env.obs_layout(4)
+    at = variant_env.obs_layout()
     last = jax.tree_util.tree_map(lambda x: x[-1], ss)
     r = phys.readout(last.plant, params.physics)
     # (compiled in the scan, and eagerly here: equal to round-off)
@@ -671,93 +691,126 @@ def test_variants_are_off_by_default(track, run_variant):
     assert int(params.delay) == 0 and float(params.obs_noise) == 0.0
 
 
-def test_delay_shows_the_sensors_of_k_steps_ago(track, run_variant):
+def test_delay_shows_the_sensors_of_k_steps_ago(variant_env, run_variant):
     """With delay k the sensory blocks at step t are the undelayed run's at t - k (the
     start's before that); the goal, last action and phase are not delayed; the plant is
     the same. delay is traced: both runs share one compiled program."""
-    from jaxphal.envs import _env
-
-    key, acts, k = jax.random.PRNGKey(1), _actions(), 3
-    base = track.default_params
+    key, acts, k = jax.random.PRNGKey(1), _actions(variant_env), 3
+    base = variant_env.default_params
     delayed = eqx.tree_at(lambda p: p.delay, base, jnp.asarray(k, jnp.int32))
     o0, _, s0, _ = run_variant(base, key, acts)
     compiled = run_variant._cache_size()
     o3, _, s3, _ = run_variant(delayed, key, acts)
     assert run_variant._cache_size() == compiled
-    sens = slice(0, _env.obs_layout(4)["force"].stop)
+    sens = _sensory(s0)
     o0, o3 = np.asarray(o0), np.asarray(o3)
     np.testing.assert_array_equal(o3[k:, sens], o0[:-k, sens])
     np.testing.assert_array_equal(o3[:k, sens], np.broadcast_to(o0[0, sens], (k, sens.stop)))
     np.testing.assert_array_equal(o3[:, sens.stop :], o0[:, sens.stop :])
     np.testing.assert_array_equal(np.asarray(s3.plant.real.p), np.asarray(s0.plant.real.p))
     with pytest.raises(ValueError, match=r"delay: must be a whole number .* max_delay = 10"):
-        track.make_params(delay=11)
+        variant_env.make_params(delay=11)
 
 
-def test_obs_noise_is_gaussian_on_the_sensory_blocks_only(track, run_variant):
+def test_obs_noise_is_gaussian_on_the_sensory_blocks_only(variant_env, run_variant):
     """Noise of std sigma on the sensory blocks (measured std within 10 %, mean within
     3 standard errors of 0), none on the others, and the plant unchanged."""
-    from jaxphal.envs import _env
-
-    key, acts, sigma = jax.random.PRNGKey(2), _actions(), 0.05
-    base = track.default_params
+    key, acts, sigma = jax.random.PRNGKey(2), _actions(variant_env), 0.05
+    base = variant_env.default_params
     noisy = eqx.tree_at(lambda p: p.obs_noise, base, jnp.asarray(sigma))
     clean, _, s0, _ = run_variant(base, key, acts)
     obs, _, s1, _ = run_variant(noisy, key, acts)
-    stop = _env.obs_layout(4)["force"].stop
+    stop = _sensory(s0).stop
     d = (np.asarray(obs) - np.asarray(clean))[:, :stop].ravel()
     assert abs(d.std() / sigma - 1) < 0.1 and abs(d.mean()) < 3 * sigma / np.sqrt(d.size)
     np.testing.assert_array_equal(np.asarray(obs)[:, stop:], np.asarray(clean)[:, stop:])
     np.testing.assert_array_equal(np.asarray(s1.plant.real.p), np.asarray(s0.plant.real.p))
 
 
-def test_weakness_scales_the_force_and_keeps_the_start(track, run_variant):
+def test_weakness_scales_the_force_and_keeps_the_start(variant_env, run_variant):
     """strength s_i: F_CF = f_max s_i a_i (the plant advanced by jaxphal.plant with those
-    forces); a0 = F_PT / (f_max s_i), so the start still holds: F_SE stays F_PT."""
-    strength = np.array([1.0, 0.5, 0.8, 1.0])
-    weak = track.make_params(strength=strength)
-    f_pt = float(weak.physics.controller.pretension)
-    np.testing.assert_allclose(np.asarray(weak.a0), f_pt / (0.05 * strength), rtol=1e-12)
-    acts = _actions()
+    forces); a0 = F_0 / (f_max s_i) for the start's holding forces F_0 (the phalange's:
+    F_PT), so the start still holds: F_SE stays F_0."""
+    env = variant_env
+    strength = np.resize([1.0, 0.5, 0.8], _n_mtu(env))
+    weak, intact = env.make_params(strength=strength), env.default_params
+    f_max = float(weak.f_max)
+    np.testing.assert_allclose(np.asarray(weak.a0) * strength, intact.a0, rtol=1e-12)
+    if _n_mtu(env) == 4:  # the phalange: held upright by the pre-tension
+        f_pt = float(weak.physics.controller.pretension)
+        np.testing.assert_allclose(np.asarray(intact.a0) * f_max, f_pt, rtol=1e-12)
+    acts = _actions(env)
     _, s0, ss, _ = run_variant(weak, jax.random.PRNGKey(0), acts)
-    want = phys.advance(s0.plant, 0.05 * strength * acts[0], weak.physics, weak.dt, 2, 1)
+    want = phys.advance(
+        s0.plant, f_max * strength * acts[0], weak.physics, weak.dt, env.n_sub, env.n_jac
+    )
     # (compiled inside the scan and eagerly: equal to round-off, 3e-14 relative)
     np.testing.assert_allclose(ss.plant.real.p[0], want.real.p, rtol=1e-12, atol=1e-22)
     _, _, held, _ = run_variant(weak, jax.random.PRNGKey(0), jnp.tile(weak.a0, (40, 1)))
     f_se = np.asarray(
         phys.readout(jax.tree_util.tree_map(lambda x: x[-1], held).plant, weak.physics).f_se
     )
-    np.testing.assert_allclose(f_se, f_pt, rtol=1e-3)
+    f_0 = np.asarray(intact.a0) * f_max
+    np.testing.assert_allclose(f_se, f_0, rtol=1e-3)
 
 
-def test_randomisation_draws_within_ranges_per_episode(track, run_variant):
+def _tendon_lengths(mtu, origins, via, insertions, rot, base):
+    """Path lengths [m] in NumPy: origin, the used via points and the insertion, each
+    from the body coordinates of its segment (-1: ground) through the segment's pose."""
+    n = origins.shape[0]
+    o_seg = mtu.origin_segment or (-1,) * n
+    i_seg = mtu.insertion_segment or (0,) * n
+    v_seg = mtu.via_segment or ((),) * n
+
+    def world(seg, b):
+        return b if seg < 0 else base[seg] + rot[seg] @ b
+
+    lengths = []
+    for i in range(n):
+        points = [world(o_seg[i], origins[i])]
+        points += [world(s, via[i, j]) for j, s in enumerate(v_seg[i])]
+        points.append(world(i_seg[i], insertions[i]))
+        lengths.append(sum(np.linalg.norm(b - a) for a, b in zip(points, points[1:])))
+    return np.array(lengths)
+
+
+def test_randomisation_draws_within_ranges_per_episode(variant_env, run_variant):
     """Per-episode draws in their ranges, different between episodes; the episode's
     tendons are the offset attachment points' (rest lengths against a NumPy
-    computation from the body pose); the episode runs."""
+    computation from the body poses); the episode runs."""
     from jaxphal.envs import _env
 
+    env = variant_env
+    n_mtu, n_seg = _n_mtu(env), env.default_params.physics.n_segment
     rnd = dict(mass=(0.8, 1.2), kse=(0.7, 1.3), attachment=5e-4)
-    params = track.make_params(randomise=rnd)
+    params = env.make_params(randomise=rnd)
     keys = jax.random.split(jax.random.PRNGKey(4), 8)
-    draws = jax.vmap(lambda k: track.reset(k, params)[1].draw)(keys)
+    draws = jax.vmap(lambda k: env.reset(k, params)[1].draw)(keys)
     mass, kse = np.asarray(draws.mass), np.asarray(draws.kse)
-    assert mass.shape == (8, 1) and kse.shape == (8, 4)
-    assert (0.8 <= mass).all() and (mass <= 1.2).all() and len(np.unique(mass)) == 8
-    assert (0.7 <= kse).all() and (kse <= 1.3).all() and len(np.unique(kse)) == 32
-    for off in (draws.origins, draws.insertions):
+    assert mass.shape == (8, n_seg) and kse.shape == (8, n_mtu)
+    assert (0.8 <= mass).all() and (mass <= 1.2).all() and len(np.unique(mass)) == 8 * n_seg
+    assert (0.7 <= kse).all() and (kse <= 1.3).all() and len(np.unique(kse)) == 8 * n_mtu
+    for off in (draws.origins, draws.via, draws.insertions):
         off = np.asarray(off)
-        assert np.abs(off).max() <= 5e-4 and np.abs(off).max() > 2.5e-4
-    obs, s0, _, te = run_variant(params, keys[0], _actions())
-    m = params.physics.mtu
+        assert off.size == 0 or 2.5e-4 < np.abs(off).max() <= 5e-4
+    obs, s0, _, te = run_variant(params, keys[0], _actions(env))
+    m, d = params.physics.mtu, s0.draw
     y = phys.readout(s0.plant, params.physics)
-    rot, base = np.asarray(y.rot).reshape(3, 3), np.asarray(y.base).reshape(3)
-    ins = base[:, None] + rot @ (np.asarray(m.insertions) + np.asarray(s0.draw.insertions)).T
-    org = np.asarray(m.origins) + np.asarray(s0.draw.origins)
+    rot = np.asarray(y.rot).reshape(n_seg, 3, 3)
+    base = np.asarray(y.base).reshape(n_seg, 3)
+    drawn = [
+        np.asarray(a) + np.asarray(b)
+        for a, b in ((m.origins, d.origins), (m.via, d.via), (m.insertions, d.insertions))
+    ]
     np.testing.assert_allclose(
-        np.asarray(s0.rest_length), np.linalg.norm(ins.T - org, axis=1), rtol=1e-12
+        np.asarray(s0.rest_length), _tendon_lengths(m, *drawn, rot, base), rtol=1e-12
     )
+    nominal = _tendon_lengths(
+        m, np.asarray(m.origins), np.asarray(m.via), np.asarray(m.insertions), rot, base
+    )
+    assert np.abs(np.asarray(s0.rest_length) - nominal).max() > 1e-5  # the draw moved them
     ep = _env.plant_physics(s0, params)
-    np.testing.assert_allclose(np.asarray(ep.mtu.kse), float(m.kse) * np.asarray(s0.draw.kse))
+    np.testing.assert_allclose(np.asarray(ep.mtu.kse), np.asarray(m.kse) * np.asarray(d.kse))
     assert np.isfinite(np.asarray(obs)).all() and not np.asarray(te).any()
 
 

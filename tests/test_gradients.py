@@ -3,6 +3,7 @@ forward against reverse mode, tuning and sensitivities."""
 
 import csv
 import functools
+import io
 import json
 
 import jax
@@ -16,8 +17,17 @@ from conftest import config_path
 from jaxphal import _metrics
 from jaxphal._cli import main
 from jaxphal._config import per_mtu
-from jaxphal._grad import Objective, ParamSpace, rollout, sensitivities, tune, value_and_grad
+from jaxphal._grad import (
+    Objective,
+    ParamSpace,
+    _names,
+    rollout,
+    sensitivities,
+    tune,
+    value_and_grad,
+)
 from jaxphal._solve import _Newton, _VeryChord
+from jaxphal.files import csv_text
 
 GRAD_RTOL = 1e-3  # AD vs central FD, relative
 # AD at the default tolerances (rtol 1e-6) vs FD at tight ones: bounded by the solve's own
@@ -206,6 +216,7 @@ def test_successful_stage_solve_is_unchanged():
     np.testing.assert_allclose([y, dy], [y_true, dy_true], rtol=1e-7)
 
 
+@pytest.mark.slow  # CI time (~45 s); the FD check at the reference gains stays in CI
 def test_gradient_survives_a_failed_stage_solve():
     # At these gains (where a `tune --lr 0.2` run stopped) a stage solve of a rejected
     # step diverges at the default tolerances, and both modes used to raise inside the
@@ -254,6 +265,7 @@ def test_short_tuning_run_decreases_objective(tmp_path):
     assert (tmp_path / "loss_curve.png").stat().st_size > 0
 
 
+@pytest.mark.slow  # CI time (~45 s); a short tuning run stays in CI
 def test_tuning_stops_on_non_finite_loss_and_keeps_best(tmp_path, capsys):
     # Tracking alone favours higher gains; a huge learning rate throws K_P from 50 to
     # ~1000 N/m, where circumduction's tendons
@@ -288,6 +300,22 @@ def test_tuning_stops_on_non_finite_loss_and_keeps_best(tmp_path, capsys):
     assert float(kept.params.controller.kp) == pytest.approx(50.0)
 
 
+def test_history_columns_of_a_matrix_leaf_stay_one_field_each():
+    """A (K, 3) leaf's columns are named command.offsets[k,j]: the CSV quotes them, so
+    a reader gets one field per column back (the end-to-end run below is slow)."""
+    cfg = jp.load_config(
+        config_path("flexion_fast"), {"command.offsets": np.zeros((2, 3)).tolist()}
+    )
+    names = _names(ParamSpace.build(cfg.params, ["controller.kp", "command.offsets"]))
+    offsets = [f"command.offsets[{k},{j}]" for k in range(2) for j in range(3)]
+    assert names == ["controller.kp", *offsets]
+    rows = [[0, 1.5, *range(7)], [1, 0.25, *np.linspace(0, 1, 7)]]
+    back = list(csv.reader(io.StringIO(csv_text(["step", "loss", *names], rows))))
+    assert back[0] == ["step", "loss", *names]
+    assert [[float(x) for x in r] for r in back[1:]] == [[float(x) for x in r] for r in rows]
+
+
+@pytest.mark.slow  # CI time (~100 s: compiles the 6-tangent gradient); the format is above
 def test_trajectory_tuning_writes_a_parseable_history(tmp_path):
     """`--wrt command.offsets` tunes a (K, 3) leaf: its columns are named
     command.offsets[k,j], so history.csv must quote them to stay one field each."""

@@ -128,6 +128,7 @@ def test_block_triangular_solve_matches_dense(batching, block_field):
     ks = jnp.linspace(1.0, 50.0, 5)
     y0 = jnp.array([1.0, 0.5, -0.2, 0.3, 0.7, 0.0, 0.0])
 
+    @jax.jit  # (eager, op by op, it took ~20 s)
     def step(solver):
         return jax.vmap(lambda k: jnp.stack(solver.step(term, 0.0, 0.3, y0, k, None, False)[:2]))(
             ks

@@ -313,6 +313,7 @@ def test_lu_matches_lineax(transpose):
     np.testing.assert_allclose(lhs, b, rtol=0, atol=1e-12)
 
 
+@pytest.mark.slow  # CI time (~60 s); the sweep's rows and its CLI stay in CI
 def test_slow_members_are_rerun_with_the_full_budget():
     """At the default tolerances flexion_fast needs ~340 steps at K_P = 300 N/m and ~64,000
     at 1e4 (the MTCs chatter): with max_steps = 8000 the first pass gives each member

@@ -26,9 +26,8 @@ def _with_kp(cfg, kp):
     return jp.Config(jp.set_param(cfg.params, "controller.kp", kp), cfg.options)
 
 
-def test_jit_matches_eager_entry_point(short):
-    f = jax.jit(lambda p: jp.simulate(jp.Config(p, short.options)).real_tip)
-    np.testing.assert_array_equal(f(short.params), jp.simulate(short).real_tip)
+# jit(simulate) against the eager entry point, bitwise: test_cache.py (from the cache
+# and traced).
 
 
 def test_vmap_over_gains_matches_individual_runs(short):
