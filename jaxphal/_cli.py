@@ -476,6 +476,8 @@ def cmd_sweep(args) -> int:
 def cmd_bench(args) -> int:
     if args.repeats < 1:
         raise CLIError(f"--repeats: must be >= 1, got {args.repeats}")
+    if args.peer_python is not None and not os.access(args.peer_python, os.X_OK):
+        raise CLIError(f"--peer-python: not an executable file: {args.peer_python}")
     use_cpu_devices(args.cpu_devices)
     from . import bench
     from .envs.bench import bench_env
@@ -847,6 +849,12 @@ def build_parser() -> argparse.ArgumentParser:
         help="JAX CPU devices (default: one per usable core unless "
         "JAX_NUM_CPU_DEVICES or XLA_FLAGS set a count); the sweep section times "
         "one device and all of them",
+    )
+    p.add_argument(
+        "--peer-python",
+        metavar="PY",
+        help="the Python of a venv with MyoSuite (it needs gymnasium < 1.3): the env "
+        "section then times MyoSuite's finger env in it, in rounds with jaxphal's",
     )
     p.set_defaults(func=cmd_bench)
 

@@ -18,9 +18,11 @@ Sections (``--only``):
 - ``lsoda`` (with the ``lsoda`` extra, numba and numbalsoda; skipped without): one warm
   60 s flexion solve and a 256-member K_P sweep next to the test suite's reference
   right-hand side in numba under numbalsoda's LSODA (tests/reference_numba.py, source
-  checkouts) in a serial loop, with each solve's COM error against a tight reference;
+  checkouts) in a serial loop, with each solve's COM error against a tight reference,
+  and both again with jaxphal's tolerances loosened to numbalsoda's accuracy;
 - ``env`` (added by the CLI from `jaxphal.envs.bench`): env steps/s of one Gymnasium env,
-  a 64-env vector env and 256 JAX-native envs stepped inside `lax.scan`;
+  a 64-env vector env and 256 JAX-native envs stepped inside `lax.scan`, and with
+  ``--peer-python`` MyoSuite's finger env in that interpreter, in rounds with them;
 - ``gains`` (only with ``--only``: tens of minutes): the K_P x R_D gain range of every
   case, swept in one pass and with slow members re-run, steps per member and the
   single-solve times of the paper's gains, the median member and the slowest.
@@ -364,6 +366,9 @@ def bench_sweep(args) -> dict:
 LSODA_KP = (2e3, 2e4, 256)  # bench lsoda's sweep: K_P [N/m], log spaced
 LSODA_LOOP_EVERY = 4  # numbalsoda's serial loop times every 4th member, scaled to all
 LSODA_TIGHT = {"rtol": 1e-10, "atol": 1e-13, "method": "Radau"}  # the COM errors' yardstick
+# Factors on the config's rtol and atol tried, loosest first, for jaxphal at numbalsoda's
+# accuracy (the first whose COM error is at most numbalsoda's at the config's tolerances).
+LSODA_LOOSER = (16.0, 8.0, 4.0, 2.0)
 
 
 def _lsoda_skipped(args) -> str | None:
@@ -387,7 +392,9 @@ def bench_lsoda(args) -> dict:
     against the SciPy reference at `LSODA_TIGHT`; a 256-member K_P sweep (`LSODA_KP`, one
     device; jaxphal with the config's solver, Rodas4 by default) against numbalsoda in a
     serial Python loop (every `LSODA_LOOP_EVERY`-th member, its rate taken as the whole
-    loop's), in sims/s.
+    loop's), in sims/s. Both again with jaxphal at numbalsoda's accuracy: the config's
+    tolerances times the loosest `LSODA_LOOSER` factor whose COM error is at most
+    numbalsoda's (the issue's "same or better accuracy").
     Skipped, with a line saying why, without numba and numbalsoda (the `lsoda` extra)."""
     import numpy as np
 
@@ -415,25 +422,38 @@ def bench_lsoda(args) -> dict:
 
     traj = simulate(cfg)  # compiled (or loaded from the cache) here, not timed
     Y, nfev = nb.simulate(p, opts.rtol, opts.atol, tight["t"])  # numba compiles here
+    lsoda = "numbalsoda LSODA (numba cfunc)"
     rows = {
         ours: {"steps": int(traj.stats.num_steps), "com_error_mm": com(traj.real_com[:, 0])},
-        "numbalsoda LSODA (numba cfunc)": {
-            "rhs_calls": nfev,
-            "com_error_mm": com(Y[:, nb.REAL_COM]),
-        },
+        lsoda: {"rhs_calls": nfev, "com_error_mm": com(Y[:, nb.REAL_COM])},
+    }
+    for factor in LSODA_LOOSER:  # each a compile (tolerances are static)
+        tol = [f"solver.rtol={opts.rtol * factor!r}", f"solver.atol={opts.atol * factor!r}"]
+        loose = load_config(args.config, ["sim.energy=false", *tol])
+        traj = simulate(loose)
+        if com(traj.real_com[:, 0]) <= rows[lsoda]["com_error_mm"]:
+            break
+    else:
+        loose, factor = cfg, 1.0
+        traj = simulate(cfg)
+    matched = f"jaxphal {solver}, rtol x {factor:g}"
+    rows[matched] = {
+        "steps": int(traj.stats.num_steps),
+        "com_error_mm": com(traj.real_com[:, 0]),
+        "rtol": loose.options.rtol,
+        "atol": loose.options.atol,
     }
     warm = best_of_each(
         {
             ours: lambda: simulate(cfg),
-            "numbalsoda LSODA (numba cfunc)": lambda: nb.simulate(
-                p, opts.rtol, opts.atol, tight["t"]
-            ),
+            lsoda: lambda: nb.simulate(p, opts.rtol, opts.atol, tight["t"]),
+            matched: lambda: simulate(loose),
         },
         args.repeats,
     )
     for label, t in warm.items():
         rows[label]["warm_s"] = t
-    base = rows["numbalsoda LSODA (numba cfunc)"]["warm_s"]
+    base = rows[lsoda]["warm_s"]
     print(
         f"\n== lsoda: {args.config}, t_end = {opts.t_end:g} s, rtol = {opts.rtol:g}, "
         f"atol = {opts.atol:g}, {len(tight['t'])} saves, best of {args.repeats}; COM error "
@@ -453,42 +473,51 @@ def bench_lsoda(args) -> dict:
 
     kps = np.geomspace(*LSODA_KP)
     devices = tuple(jax.devices())[:1]
-    first, again = _kp_sweep(cfg, kps, devices, itertools.count(1))
+    bump = itertools.count(1)
+    sweeps = {  # label: (first sweep, warm sweep)
+        f"jaxphal sweep {solver}, 1 dev, {len(kps)} members": _kp_sweep(cfg, kps, devices, bump),
+        f"  the same, rtol x {factor:g}": _kp_sweep(loose, kps, devices, bump),
+    }
     loop = kps[::LSODA_LOOP_EVERY]
     members = [p.copy() for _ in loop]
     for q, k in zip(members, loop):
         q[nb.HEADER : nb.HEADER + P.n] = k
-    sweep_label = f"jaxphal sweep {solver}, 1 dev, {len(kps)} members"
     loop_label = f"numbalsoda loop ({len(loop)} of {len(kps)}: every {LSODA_LOOP_EVERY}th)"
     warm = best_of_each(
         {
-            sweep_label: again,
+            **{label: again for label, (_, again) in sweeps.items()},
             loop_label: lambda: [nb.simulate(q, opts.rtol, opts.atol, tight["t"]) for q in members],
         },
         max(2, args.repeats // 2),
     )
-    rows[sweep_label] = {
-        "sims_per_s": len(kps) / warm[sweep_label],
-        "warm_s": warm[sweep_label],
-        "compile_s": first.summary["compile_s"],
-        "failures": first.summary["failures"],
-    }
+    for label, (first, _) in sweeps.items():
+        rows[label] = {
+            "sims_per_s": len(kps) / warm[label],
+            "warm_s": warm[label],
+            "compile_s": first.summary["compile_s"],
+            "failures": first.summary["failures"],
+        }
     rows[loop_label] = {"sims_per_s": len(loop) / warm[loop_label], "warm_s": warm[loop_label]}
     print(
         f"\n== lsoda sweep: K_P over [{kps[0]:g}, {kps[-1]:g}] N/m, {len(kps)} members, "
         f"one {devices[0].platform} device, best of {max(2, args.repeats // 2)}"
     )
     print(f"{'':52s} {'sims/s':>8s} {'wall [s]':>9s} {'compile [s]':>12s}")
-    for label in (sweep_label, loop_label):
+    for label in (*sweeps, loop_label):
         r = rows[label]
         comp = f"{r['compile_s']:.1f}" if "compile_s" in r else "-"
         print(f"{label:52s} {r['sims_per_s']:8.2f} {r['warm_s']:9.2f} {comp:>12s}")
-    speedup = rows[sweep_label]["sims_per_s"] / rows[loop_label]["sims_per_s"]
-    rows.update(sweep_speedup_vs_lsoda_loop=speedup, versions=extra)
+    speedups = [rows[label]["sims_per_s"] / rows[loop_label]["sims_per_s"] for label in sweeps]
+    rows.update(
+        sweep_speedup_vs_lsoda_loop=speedups[0],
+        matched_sweep_speedup_vs_lsoda_loop=speedups[1],
+        versions=extra,
+    )
     print(
-        f"jaxphal / numbalsoda, one solve: {rows[ours]['ratio_vs_lsoda']:.2f}x "
-        f"(target: <= 1.5x); "
-        f"jaxphal sweep vs numbalsoda loop: {speedup:.2f}x (target: >= 3x)"
+        f"jaxphal / numbalsoda, one solve: {rows[ours]['ratio_vs_lsoda']:.2f}x at the same "
+        f"tolerances, {rows[matched]['ratio_vs_lsoda']:.2f}x at its accuracy (target: <= "
+        f"1.5x); jaxphal sweep vs numbalsoda loop: {speedups[0]:.2f}x and {speedups[1]:.2f}x "
+        "(target: >= 3x)"
     )
     return rows
 

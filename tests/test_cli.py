@@ -154,7 +154,8 @@ def test_budget_stops_a_long_solve_and_keeps_what_it_reached(capsys, tmp_path):
 
 def test_simulate_writes_documented_outputs(tmp_path):
     out = tmp_path / "flex"
-    assert main(["simulate", FLEX, "--out", str(out), "-q", "--set", "sim.t_end=20.0"]) == 0
+    # (t_end as in test_rerun_leaves_no_stale_files: one compiled solve for both)
+    assert main(["simulate", FLEX, "--out", str(out), "-q", "--set", "sim.t_end=2.0"]) == 0
     head = (out / "trajectory.csv").read_text().splitlines()[0].split(",")
     required = ["t"]
     for name in ("real_com", "virtual_com", "real_tip", "virtual_tip"):
@@ -163,7 +164,7 @@ def test_simulate_writes_documented_outputs(tmp_path):
         required += [f"{name}_{i}" for i in range(1, 5)]
     assert head[: len(required)] == required
     data = np.loadtxt(out / "trajectory.csv", delimiter=",", skiprows=1)
-    assert data.shape[0] == 201 and np.allclose(data[:, 0], np.linspace(0, 20, 201))
+    assert data.shape[0] == 21 and np.allclose(data[:, 0], np.linspace(0, 2, 21))
     assert np.isfinite(data).all()
     summary = json.loads((out / "summary.json").read_text())
     for key in (
@@ -212,6 +213,7 @@ def test_help_and_no_traceback_in_a_real_process(tmp_path):
         (["bench", "--only", "sweeep", "--cpu-devices", "0"], "--cpu-devices: must be >= 1"),
         # 1 device: this process's JAX may have started (with one) or not (then it gets one)
         (["bench", "--only", "sweeep", "--cpu-devices", "1"], "--only: unknown section 'sweeep'"),
+        (["bench", "--peer-python", "/no/such/python"], "--peer-python: not an executable file"),
     ],
 )
 def test_bench_bad_options_get_one_line_errors(capsys, argv, key):
