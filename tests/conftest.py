@@ -81,7 +81,7 @@ def no_compile(monkeypatch):
     monkeypatch.setattr(_sweep, "_compiled", refuse)
 
 
-# Files by their measured CI time, heaviest first: `--dist loadfile` hands files out in
+# Files by their measured CI time, heaviest first: xdist hands the groups (files) out in
 # collection order, and a heavy file handed out last runs alone on one worker while the
 # other has finished.
 _HEAVY_FIRST = (
@@ -101,6 +101,14 @@ _HEAVY_FIRST = (
 )
 
 
+# Files whose tests share `simulated(case)`: one xdist group, so one worker solves each
+# case once (`--dist loadgroup`; every other file is a group of its own, as loadfile).
+_SIMULATED = ("test_reference.py", "test_invariants.py", "test_paper.py")
+
+
 def pytest_collection_modifyitems(items):
     rank = {name: i for i, name in enumerate(_HEAVY_FIRST)}
     items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable within a file
+    for item in items:
+        name = item.path.name
+        item.add_marker(pytest.mark.xdist_group("simulated" if name in _SIMULATED else name))

@@ -216,6 +216,7 @@ def test_episode_length_is_horizon_over_dt(track):
         assert not res["terminated"].any()
 
 
+@pytest.mark.slow  # CI time (~25 s: 60,000 steps); the count at 1 ms stays in CI (above)
 def test_paper_episode_length_at_1ms(track):
     """The paper's 60 s episode at a 1 ms control interval ends after 60000 steps
     (summing dt it took 60001), stepped to the end."""
