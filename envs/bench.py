@@ -49,7 +49,7 @@ def bench_env(args, tasks=("PhalangeTrack", "FingerTrack")) -> dict:
 
 
 def _peer_round(python: str) -> dict:
-    """One round of `_peer_myosuite.py` in `python`: its JSON, with steps/s added."""
+    """One round of `_peer_myosuite.py` in `python`: the JSON it prints."""
     script = Path(__file__).with_name("_peer_myosuite.py")
     env_id, steps, vec_steps = PEER
     done = subprocess.run(
