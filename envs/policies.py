@@ -21,9 +21,10 @@ joint, which a 10 ms zero-order hold destabilises (see the README).
 
 from __future__ import annotations
 
-from collections.abc import Callable
-from typing import Any, NamedTuple
+import abc
+from typing import Any, ClassVar, NamedTuple
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 
@@ -34,38 +35,57 @@ from . import _finger_tasks as finger_tasks
 from . import _tasks as tasks
 
 
-class Policy(NamedTuple):
-    init: Callable[[Any], Any]
-    act: Callable[..., tuple[jax.Array, Any]]
-    name: str = "policy"
+class Policy(eqx.Module):
+    """A policy: `init(params)` its state at an episode's start, `act(key, pstate, obs,
+    env_state, params)` the activations in [0, 1]^n and the next state. An equinox
+    module, so its arrays (gains, network weights) are traced: `rollout` compiles once
+    per kind of policy and env, not once per call."""
+
+    name: ClassVar[str] = "policy"
+
+    def init(self, params):
+        return ()
+
+    @abc.abstractmethod
+    def act(self, key, ps, obs, s, params) -> tuple[jax.Array, Any]:
+        raise NotImplementedError
+
+
+class _Zero(Policy):
+    name = "zero"
+
+    def act(self, key, ps, obs, s, params):
+        return jnp.zeros(params.physics.n_mtu), ps
+
+
+class _Random(Policy):
+    name = "random"
+
+    def act(self, key, ps, obs, s, params):
+        return jax.random.uniform(key, (params.physics.n_mtu,), dtype=jnp.float64), ps
+
+
+class _Pretension(Policy):
+    name = "pretension"
+
+    def act(self, key, ps, obs, s, params):
+        return params.a0, ps
 
 
 def zero() -> Policy:
     """No activation at all (a = 0: every MTU relaxes)."""
-
-    def act(key, ps, obs, s, params):
-        return jnp.zeros(params.physics.n_mtu), ps
-
-    return Policy(lambda params: (), act, "zero")
+    return _Zero()
 
 
 def random_uniform() -> Policy:
     """a ~ U[0, 1]^n, a fresh draw every control interval."""
-
-    def act(key, ps, obs, s, params):
-        return jax.random.uniform(key, (params.physics.n_mtu,), dtype=jnp.float64), ps
-
-    return Policy(lambda params: (), act, "random")
+    return _Random()
 
 
 def pretension() -> Policy:
     """Hold the activations of the start equilibrium (`EnvParams.a0`: the pre-tension
     F_PT on every MTU of the phalange; on the finger, what holds it straight)."""
-
-    def act(key, ps, obs, s, params):
-        return params.a0, ps
-
-    return Policy(lambda params: (), act, "pretension")
+    return _Pretension()
 
 
 class CNSState(NamedTuple):
@@ -81,21 +101,22 @@ def _command(task, t, physics):
     return tasks.plan(task, t, physics.phalange.length, projected=True)[1]
 
 
-def pd_cns(kp=None, rd=None, n_sub: int = 1) -> Policy:
-    """The paper's virtual CNS as a policy. Gains K_P [N/m], R_D [N s/m] (scalars or one
-    per MTU) default to `params.physics.controller`; the virtual chain is advanced with
-    ROS2 (`n_sub` substeps per control interval) along the task's plan."""
+class _PDCNS(Policy):
+    kp: Any
+    rd: Any
+    n_sub: int = eqx.field(static=True)
+    name = "pd_cns"
 
-    def init(params):
+    def init(self, params):
         return CNSState(phys.rest_virtual(params.physics), jnp.zeros(()))
 
-    def act(key, ps: CNSState, obs, s: _env.EnvState, params):
+    def act(self, key, ps: CNSState, obs, s: _env.EnvState, params):
         ph = params.physics
-        fresh = init(params)  # a new episode (also after an auto-reset)
+        fresh = self.init(params)  # a new episode (also after an auto-reset)
         ps = jax.tree_util.tree_map(lambda a, b: jnp.where(s.steps == 0, a, b), fresh, ps)
         ctl = ph.controller
-        k_p = ctl.kp if kp is None else kp
-        r_d = ctl.rd if rd is None else rd
+        k_p = ctl.kp if self.kp is None else self.kp
+        r_d = ctl.rd if self.rd is None else self.rd
         r = phys.readout(s.plant, _env.plant_physics(s, params))  # the real tendons
         # Calibrated at the start: a drawn plant's tendons (EnvParams.randomise) start
         # longer or shorter than the nominal ones by this much (zero for the nominal).
@@ -105,10 +126,16 @@ def pd_cns(kp=None, rd=None, n_sub: int = 1) -> Policy:
         f_cf = k_p * eps + r_d * (r.length_rate - v_rate) + ctl.pretension
         f_cf = jnp.maximum(f_cf, 0.0)
         cmd = lambda t: _command(s.task, t, ph)  # noqa: E731
-        virtual = phys.advance_virtual(ps.virtual, cmd, ps.t, ph, params.dt, n_sub)
+        virtual = phys.advance_virtual(ps.virtual, cmd, ps.t, ph, params.dt, self.n_sub)
         return f_cf / params.f_max, CNSState(virtual, ps.t + params.dt)
 
-    return Policy(init, act, "pd_cns")
+
+def pd_cns(kp=None, rd=None, n_sub: int = 1) -> Policy:
+    """The paper's virtual CNS as a policy. Gains K_P [N/m], R_D [N s/m] (scalars or one
+    per MTU) default to `params.physics.controller`; the virtual chain is advanced with
+    ROS2 (`n_sub` substeps per control interval) along the task's plan."""
+    as_array = lambda g: None if g is None else jnp.asarray(g, jnp.float64)  # noqa: E731
+    return _PDCNS(as_array(kp), as_array(rd), n_sub)
 
 
 BASELINES = {"pd_cns": pd_cns, "zero": zero, "random": random_uniform, "pretension": pretension}
@@ -123,8 +150,13 @@ def rollout(env, policy: Policy, params, key, num_envs: int, num_steps: int | No
     `mean_posture_error_deg`), and the per-step `tip` and `desired` tip of env 0."""
     if num_steps is None:
         num_steps = int(round(float(params.horizon) / float(params.dt)))
-    keys = jax.random.split(key, num_envs)
+    res = _rollout(env, policy, params, jax.random.split(key, num_envs), num_steps)
+    res["tip"], res["desired"] = res["tip"][0], res["desired"][0]
+    return res
 
+
+@eqx.filter_jit
+def _rollout(env, policy: Policy, params, keys, num_steps: int):
     def one(key):
         k_reset, k_run = jax.random.split(key)
         obs, s = env.reset(k_reset, params)
@@ -161,9 +193,7 @@ def rollout(env, policy: Policy, params, key, num_envs: int, num_steps: int | No
             desired=out["desired"],
         )
 
-    res = jax.jit(jax.vmap(one))(keys)
-    res["tip"], res["desired"] = res["tip"][0], res["desired"][0]
-    return res
+    return jax.vmap(one)(keys)
 
 
 def _errors(info) -> list[str]:

@@ -271,7 +271,9 @@ def ros2(f, t0, y0, dt, n_sub: int, kinks=(), flag_iters: int = 2):
             return lu_solve(lu_factor(eye_k - g * m[None, :]), uq)
 
         def stage(x, r):  # k with W k = r, the flags from q = x[kinks]
-            u = lu_solve(lu, r)
+            # After z: vmapped, the two are batched LAPACK solves that XLA may run at
+            # once, which deadlocks (a 64-env finger vector env hung in its first step).
+            u = lu_solve(lu, _after(r, z[:, 0]))
             q, uq = x[idx], u[idx]
             m = q > 0
             for _ in range(flag_iters):

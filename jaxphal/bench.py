@@ -206,8 +206,9 @@ def bench_simulate(args, reference=("LSODA", "Radau"), reference_repeats=None) -
 
 
 def bench_grad(args) -> dict:
-    """Cost of d(tracking_mse_mm2)/d(K_P, R_D) in forward and reverse mode, as a
-    multiple of one forward solve of the same loss (all three timed in rounds)."""
+    """Cost of the gradient of tracking_mse_mm2 with respect to scale factors of K_P and
+    R_D (scalars or one per MTU) in forward and reverse mode, as a multiple of one
+    forward solve of the same loss (all three timed in rounds)."""
     import jax.numpy as jnp
 
     from . import _metrics
@@ -217,13 +218,16 @@ def bench_grad(args) -> dict:
 
     cfg = load_config(args.config, ["sim.energy=false"])
 
-    def loss(theta, mode):
-        p = set_param(set_param(cfg.params, "controller.kp", theta[0]), "controller.rd", theta[1])
+    ctl = cfg.params.controller
+
+    def loss(theta, mode):  # theta scales K_P and R_D (scalars or one per MTU)
+        p = set_param(cfg.params, "controller.kp", ctl.kp * theta[0])
+        p = set_param(p, "controller.rd", ctl.rd * theta[1])
         if mode is None:  # a plain forward solve: the default solver of `simulate`
             return _metrics.tracking_mse_mm2(solve(p, cfg.options, throw=False))
         return _metrics.tracking_mse_mm2(rollout(p, cfg.options, mode=mode))
 
-    theta = jnp.array([float(cfg.params.controller.kp), float(cfg.params.controller.rd)])
+    theta = jnp.ones(2)
     solver = resolved(cfg.options, differentiated=True).solver
     fns = {
         f"loss (forward solve, {solver})": jax.jit(lambda th: loss(th, "reverse")),
@@ -287,7 +291,7 @@ def bench_sweep(args) -> dict:
     from ._sweep import _compiled
 
     base = load_config(args.config, ["sim.energy=false"])
-    kp = float(base.params.controller.kp)
+    kp = float(np.exp(np.mean(np.log(base.params.controller.kp))))  # one per MTU: geo. mean
     all_devices = tuple(jax.devices())
     device_sets = dict.fromkeys((all_devices[:1], all_devices))
     rows = {}

@@ -4,6 +4,10 @@ tasks against an independent forward kinematics, and the PD CNS on the chain."""
 
 from __future__ import annotations
 
+import os
+import subprocess
+import sys
+
 import equinox as eqx
 import gymnasium as gym
 import jax
@@ -61,6 +65,30 @@ def test_vector_env_resets_as_the_functional_env(track):
     assert np.array_equal(v_obs, np.asarray(f_obs, np.float32))
     obs, reward, term, trunc, info = venv.step(np.full((3, 6), -0.8))
     assert obs.shape == (3, track.obs_size) and np.isfinite(info["posture_error_deg"]).all()
+
+
+_BATCH_STEPS = """
+import numpy as np
+from jaxphal import envs
+venv = envs.PhalangeVectorEnv(64, "FingerTrack")
+venv.reset(seed=0)
+for _ in range(2):
+    obs, *_ = venv.step(np.zeros((64, 6)))
+assert np.isfinite(obs).all()
+"""
+
+
+@pytest.mark.slow
+def test_a_large_vector_env_steps_under_the_default_thread_pool():
+    """64 finger envs under JAX's default CPU pool (PJRT_NPROC unset). Before the ROS2
+    stage's solve was made to wait for the kink columns' solves, the first step hung
+    (two batched LAPACK solves at once deadlock jaxlib's CPU kernels), 9 of 9 tries
+    here; a subprocess, so a hang fails the test instead of the run. Slow: ~50 s."""
+    env = {k: v for k, v in os.environ.items() if k != "PJRT_NPROC"}
+    try:
+        subprocess.run([sys.executable, "-c", _BATCH_STEPS], env=env, check=True, timeout=300)
+    except subprocess.TimeoutExpired:
+        pytest.fail("64 FingerTrack envs did not step within 300 s (the LAPACK deadlock)")
 
 
 def _rotvec_chain_tip(angles, lengths):

@@ -12,6 +12,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float, PRNGKeyArray
 
+from jaxphal.envs.policies import Policy
 from jaxphal.files import write_atomic
 
 DTYPE = jnp.float32  # the networks run in float32 (the env in float64)
@@ -132,8 +133,14 @@ def load(path: str | Path) -> tuple[ActorCritic, dict]:
     return load_tree(path, like), meta
 
 
-def as_policy(model: ActorCritic):
+class Agent(Policy):
     """The trained agent (mean action) as an `envs.policies.Policy`."""
-    from jaxphal.envs.policies import Policy
 
-    return Policy(lambda params: (), lambda key, ps, obs, s, params: (model.act(obs), ps), "ppo")
+    model: ActorCritic
+    name = "ppo"
+
+    def act(self, key, ps, obs, s, params):
+        return self.model.act(obs), ps
+
+
+as_policy = Agent

@@ -19,7 +19,9 @@ import dataclasses
 import json
 import time
 from pathlib import Path
+from typing import Any
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -106,19 +108,24 @@ def load(path: str | Path):
     return model, json.loads(path.with_name("run.json").read_text())
 
 
-def as_policy(model) -> policies.Policy:
-    """The model's deterministic action x in [-1, 1]^n as the activation (x + 1) / 2, as
-    the Gymnasium env applies it (observations cast to float32 as it does)."""
+class SB3Policy(policies.Policy):
+    """An SB3 model's deterministic action x in [-1, 1]^n as the activation (x + 1) / 2,
+    as the Gymnasium env applies it (observations cast to float32 as it does), through a
+    host callback."""
 
-    def predict(obs):
-        x, _ = model.predict(
+    model: Any = eqx.field(static=True)
+    name = "sb3_ppo"
+
+    def _predict(self, obs):
+        x, _ = self.model.predict(
             np.asarray(obs, np.float32).reshape(-1, obs.shape[-1]), deterministic=True
         )
         return np.asarray(x, np.float64).reshape(obs.shape[:-1] + (x.shape[-1],))
 
-    def act(key, ps, obs, s, params):
+    def act(self, key, ps, obs, s, params):
         shape = jax.ShapeDtypeStruct((params.physics.n_mtu,), jnp.float64)
-        x = jax.pure_callback(predict, shape, obs, vmap_method="expand_dims")
+        x = jax.pure_callback(self._predict, shape, obs, vmap_method="expand_dims")
         return jnp.clip((x + 1.0) / 2.0, 0.0, 1.0), ps
 
-    return policies.Policy(lambda params: (), act, "sb3_ppo")
+
+as_policy = SB3Policy
