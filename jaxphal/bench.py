@@ -251,7 +251,10 @@ def bench_grad(args) -> dict:
     for label, t in warm.items():
         rows[label]["warm_s"] = t
     base = rows[f"loss (forward solve, {solver})"]["warm_s"]
-    print(f"\n== grad: d tracking_mse_mm2 / d (K_P, R_D), {args.config}, best of {args.repeats}")
+    print(
+        f"\n== grad: d tracking_mse_mm2 / d (scales of K_P, R_D), {args.config}, "
+        f"best of {args.repeats}"
+    )
     print(
         f"{'':38s} {'warm [s]':>10s} {'compile [s]':>12s} {'(JAX + XLA)':>14s} "
         f"{'x forward solve':>16s}"
@@ -404,7 +407,7 @@ def bench_lsoda(args) -> dict:
 
     from . import simulate
     from ._config import case_path
-    from ._solve import resolved
+    from ._solve import resolved, solve
 
     why = _lsoda_skipped(args)
     if why:
@@ -447,11 +450,18 @@ def bench_lsoda(args) -> dict:
         "rtol": loose.options.rtol,
         "atol": loose.options.atol,
     }
+    # numbalsoda returns the states at the saves; simulate also derives ~25 signals
+    # (forces, tips, paths, ...) at each. The same solve returning its states only:
+    states = jax.jit(lambda q: solve(q, loose.options, throw=False).state)
+    states_only = "  the same, states only"
+    rows[states_only] = dict(rows[matched])
+    jax.block_until_ready(states(loose.params))
     warm = best_of_each(
         {
             ours: lambda: simulate(cfg),
             lsoda: lambda: nb.simulate(p, opts.rtol, opts.atol, tight["t"]),
             matched: lambda: simulate(loose),
+            states_only: lambda: states(loose.params),
         },
         args.repeats,
     )
@@ -519,7 +529,8 @@ def bench_lsoda(args) -> dict:
     )
     print(
         f"jaxphal / numbalsoda, one solve: {rows[ours]['ratio_vs_lsoda']:.2f}x at the same "
-        f"tolerances, {rows[matched]['ratio_vs_lsoda']:.2f}x at its accuracy (target: <= "
+        f"tolerances, {rows[matched]['ratio_vs_lsoda']:.2f}x at its accuracy, "
+        f"{rows[states_only]['ratio_vs_lsoda']:.2f}x returning the states only (target: <= "
         f"1.5x); jaxphal sweep vs numbalsoda loop: {speedups[0]:.2f}x and {speedups[1]:.2f}x "
         "(target: >= 3x)"
     )
