@@ -4,6 +4,7 @@ integrator vs adaptive Kvaerno5), jit/vmap without retracing."""
 
 from __future__ import annotations
 
+import logging
 import math
 
 import diffrax as dfx
@@ -478,6 +479,20 @@ def test_integrator_matches_adaptive_solve(track):
         f"ROS2 vs Kvaerno5: {err} mm over {moved:.3g} mm"
     )
     assert err[2 * track.n_sub] < err[track.n_sub] / 3
+
+
+def test_rollout_compiles_once_per_kind_of_policy(track, caplog):
+    """A policy's arrays are traced: a rollout with other gains runs the compiled program
+    (`jaxphal evaluate` scores every checkpoint with one compile)."""
+    params = track.default_params
+    run = lambda kp: policies.rollout(  # noqa: E731
+        track, policies.pd_cns(kp=kp), params, jax.random.PRNGKey(0), 2, 3
+    )
+    first = run(1000.0)
+    with jax.log_compiles(), caplog.at_level(logging.WARNING):
+        second = run(3000.0)
+    assert not [r.getMessage() for r in caplog.records if "jit(_rollout)" in r.getMessage()]
+    assert not np.array_equal(first["return"], second["return"])  # the new gain acted
 
 
 @pytest.mark.slow
