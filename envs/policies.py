@@ -1,6 +1,6 @@
 """Baseline policies for the functional envs, and a batched rollout to score them.
 
-A policy is a pair of pure functions (gymnax/optax style):
+A policy is an equinox module with two pure methods (`Policy`; gymnax/optax style):
 
     pstate = policy.init(params)
     action, pstate = policy.act(key, pstate, obs, env_state, params)
