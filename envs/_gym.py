@@ -22,6 +22,7 @@ import numpy as np
 from gymnasium import spaces
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
+from jax.flatten_util import ravel_pytree
 
 from ._env import OBS_LIMIT, PHALANGE_ENVS, REASONS
 from ._finger import FINGER_ENVS
@@ -87,13 +88,59 @@ def _make(task: str, params, overrides):
     return env, params
 
 
-def _compiled(name: str, fn, args, env, num_envs: int = 0):
+def _compiled(name: str, fn, args, env, layout, num_envs: int = 0):
     """`fn` compiled for `args` through jaxphal's cache of compiled programs: every env
     instance of the same task, options and shapes shares one executable, in this process
-    and (where it holds no host callback) in the next."""
-    from jaxphal.cache import compiled
+    and (where it holds no host callback) in the next. `layout`: the trees packed into
+    `args` (their structure is part of the key)."""
+    from jaxphal.cache import compiled, signature
 
-    return compiled(f"env_{name}", jax.jit(fn), args, static=(repr(env), num_envs))
+    static = (repr(env), num_envs, signature(layout))
+    return compiled(f"env_{name}", jax.jit(fn), args, static=static)
+
+
+class _Packing:
+    """The adapters' lean dispatch: the params and the (key, env state) pair live on the
+    device as one float64 vector each (`ravel_pytree`), so a step is one call of one
+    compiled program with three array arguments, and its observation, reward, flags and
+    info come back as one array, in one transfer. (Passing the trees themselves costs
+    ~1.4 us per leaf and call: ~140 us for the phalange's ~100 leaves, a third of a step.)
+    """
+
+    def __init__(self, env, params, state_shape, info_keys):
+        self.params, self.unravel_params = ravel_pytree(params)
+        zeros = jax.tree_util.tree_map(lambda x: np.zeros(x.shape, x.dtype), state_shape)
+        self.unravel_carry = ravel_pytree((jax.random.PRNGKey(0), zeros))[1]
+        self.info_keys = sorted(k for k in info_keys if k != "final_observation")
+        self.obs_size = env.obs_size
+        self.layout = (params, state_shape)
+
+    def carry(self, key, state) -> jax.Array:
+        return ravel_pytree((key, state))[0]
+
+    def pack(self, obs, reward, terminated, truncated, info) -> jax.Array:
+        """One float64 array [..., obs | reward, terminated, truncated | info values |
+        the final observation, where info has one (the vector env's)]."""
+        scalars = [reward, terminated, truncated] + [info[k] for k in self.info_keys]
+        scalars = jnp.stack([jnp.asarray(x, jnp.float64) for x in scalars], axis=-1)
+        final = [info["final_observation"]] if "final_observation" in info else []
+        return jnp.concatenate([obs, scalars, *final], axis=-1, dtype=jnp.float64)
+
+    def unpack(self, out: np.ndarray):
+        """(obs, reward, terminated, truncated, info) of `pack`'s array, on the host:
+        observations float32, info["termination_reason"] a name of `REASONS` (one env)
+        or an int (a batch)."""
+        n, m = self.obs_size, 3 + len(self.info_keys)
+        info = {k: out[..., n + 3 + i] for i, k in enumerate(self.info_keys)}
+        if out.ndim == 1:
+            info = {k: float(v) for k, v in info.items()}
+            info["termination_reason"] = REASONS[int(info["termination_reason"])]
+        else:
+            info["termination_reason"] = info["termination_reason"].astype(np.int32)
+        if out.shape[-1] > n + m:
+            info["final_observation"] = _obs(out[..., n + m :])
+        flags = out[..., n + 1] > 0, out[..., n + 2] > 0
+        return _obs(out[..., :n]), out[..., n], *flags, info
 
 
 class PhalangeGymEnv(gym.Env):
@@ -116,26 +163,44 @@ class PhalangeGymEnv(gym.Env):
         self.env, self.params = _make(task, params, overrides)
         self.observation_space, self.action_space = _spaces(self.env)
         self.render_mode = render_mode
-        self._compile()
-        self._key = None
-        self.state = None
+        self._carry = None
         self._renderer = None
+        self._compile()
 
     def _compile(self):
-        key = jax.random.PRNGKey(0)
-        self._reset = _compiled("reset", self.env.reset, (key, self.params), self.env)
-        state = jax.eval_shape(self.env.reset, key, self.params)[1]
+        env, params, key = self.env, self.params, jax.random.PRNGKey(0)
+        state = jax.eval_shape(env.reset, key, params)[1]
         action = jax.ShapeDtypeStruct(self.action_space.shape, jnp.float64)
-        self._step = _compiled(
-            "step", self.env.step_env, (key, state, action, self.params), self.env
-        )
+        info = jax.eval_shape(env.step_env, key, state, action, params)[5]
+        pk = self._packing = _Packing(env, params, state, info)
+
+        def reset(key, p):
+            key, k = jax.random.split(key)
+            obs, state = env.reset(k, pk.unravel_params(p))
+            return pk.carry(key, state), obs.astype(jnp.float64)
+
+        def step(carry, action, p):
+            key, state = pk.unravel_carry(carry)
+            key, k = jax.random.split(key)
+            obs, state, *out = env.step_env(k, state, action, pk.unravel_params(p))
+            return pk.carry(key, state), pk.pack(obs, *out)
+
+        args = (key, pk.params)
+        self._reset = _compiled("reset", reset, args, env, pk.layout)
+        args = (jax.eval_shape(reset, *args)[0], action, pk.params)
+        self._step = _compiled("step", step, args, env, pk.layout)
+
+    @property
+    def state(self):
+        """The functional env's state (an `EnvState`; None before `reset`)."""
+        return None if self._carry is None else self._packing.unravel_carry(self._carry)[1]
 
     def __getstate__(self):
         """Picklable (for `pickle`, multiprocessing, checkpoints of a whole env): the
         compiled programs and the renderer stay behind and are rebuilt on unpickling
         (from the cache of compiled programs: no recompile)."""
         state = dict(self.__dict__)
-        for name in ("_reset", "_step"):
+        for name in ("_reset", "_step", "_packing"):
             state.pop(name)
         state["_renderer"] = None
         return state
@@ -146,23 +211,18 @@ class PhalangeGymEnv(gym.Env):
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)
-        self._key, k = jax.random.split(reset_key(self.np_random))
-        obs, self.state = self._reset(k, self.params)
+        self._carry, obs = self._reset(reset_key(self.np_random), self._packing.params)
         return _obs(obs), {"t": 0.0}
 
     def step(self, action):
-        if self.state is None:
+        if self._carry is None:
             raise RuntimeError("step() before reset()")
         a = _checked(action, self.action_space.shape)
-        self._key, k = jax.random.split(self._key)
-        obs, self.state, reward, term, trunc, info = self._step(
-            k, self.state, jnp.asarray(a), self.params
-        )
-        info = {k: float(v) for k, v in info.items()}
-        info["termination_reason"] = REASONS[int(info["termination_reason"])]
+        self._carry, out = self._step(self._carry, a, self._packing.params)
+        obs, reward, term, trunc, info = self._packing.unpack(np.asarray(out))
         if self.render_mode == "human":
             self.render()
-        return _obs(obs), float(reward), bool(term), bool(trunc), info
+        return obs, float(reward), bool(term), bool(trunc), info
 
     def render(self):
         if self.render_mode is None:
@@ -204,47 +264,55 @@ class PhalangeVectorEnv(VectorEnv):
         self.observation_space = batch_space(self.single_observation_space, self.num_envs)
         self.action_space = batch_space(self.single_action_space, self.num_envs)
         self.render_mode = None
-        key = jax.random.PRNGKey(0)
-        keys = jax.random.split(key, self.num_envs)
-        reset = jax.vmap(self.env.reset, (0, None))
-        self._reset = _compiled("vector_reset", reset, (keys, self.params), self.env, self.num_envs)
-        state = jax.eval_shape(reset, keys, self.params)[1]
-        actions = jax.ShapeDtypeStruct(self.action_space.shape, jnp.float64)  # activations
-        self._step = _compiled(
-            "vector_step",
-            self._step_split,
-            (key, state, actions, self.params),
-            self.env,
-            self.num_envs,
-        )
-        self._key = None
-        self.state = None
+        self._carry = None
+        self._compile()
 
-    def _step_split(self, key, state, actions, params):
-        key, sub = jax.random.split(key)
-        keys = jax.random.split(sub, self.num_envs)
-        out = jax.vmap(self.env.step, (0, 0, 0, None))(keys, state, actions, params)
-        return key, out
+    def _compile(self):
+        env, params, n = self.env, self.params, self.num_envs
+        key = jax.random.PRNGKey(0)
+        vreset = jax.vmap(env.reset, (0, None))
+        vstep = jax.vmap(env.step, (0, 0, 0, None))
+        state = jax.eval_shape(vreset, jax.random.split(key, n), params)[1]
+        actions = jax.ShapeDtypeStruct(self.action_space.shape, jnp.float64)  # activations
+        info = jax.eval_shape(vstep, jax.random.split(key, n), state, actions, params)[5]
+        pk = self._packing = _Packing(env, params, state, info)
+
+        def reset(key, p):
+            key, k = jax.random.split(key)
+            obs, state = vreset(jax.random.split(k, n), pk.unravel_params(p))
+            return pk.carry(key, state), obs.astype(jnp.float64)
+
+        def step(carry, actions, p):
+            key, state = pk.unravel_carry(carry)
+            key, sub = jax.random.split(key)
+            obs, state, *out = vstep(jax.random.split(sub, n), state, actions, pk.unravel_params(p))
+            return pk.carry(key, state), pk.pack(obs, *out)
+
+        args = (key, pk.params)
+        self._reset = _compiled("vector_reset", reset, args, env, pk.layout, n)
+        args = (jax.eval_shape(reset, *args)[0], actions, pk.params)
+        self._step = _compiled("vector_step", step, args, env, pk.layout, n)
+
+    @property
+    def state(self):
+        """The functional envs' batched state (an `EnvState`; None before `reset`)."""
+        return None if self._carry is None else self._packing.unravel_carry(self._carry)[1]
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)
-        self._key, k = jax.random.split(reset_key(self.np_random))
-        obs, self.state = self._reset(jax.random.split(k, self.num_envs), self.params)
+        self._carry, obs = self._reset(reset_key(self.np_random), self._packing.params)
         return _obs(obs), {}
 
     def step(self, actions):
-        if self.state is None:
+        if self._carry is None:
             raise RuntimeError("step() before reset()")
         a = _checked(actions, self.action_space.shape)
-        self._key, (obs, self.state, reward, term, trunc, info) = self._step(
-            self._key, self.state, jnp.asarray(a), self.params
-        )
-        term, trunc = np.array(term), np.array(trunc)
-        done = term | trunc
+        self._carry, out = self._step(self._carry, a, self._packing.params)
+        obs, reward, term, trunc, info = self._packing.unpack(np.asarray(out))
         every = np.ones(self.num_envs, bool)
         infos = {}
         for k, v in info.items():
             if k != "final_observation":
-                infos.update({k: np.array(v), f"_{k}": every})
-        infos.update(final_obs=_obs(info["final_observation"]), _final_obs=done)
-        return _obs(obs), np.array(reward), term, trunc, infos
+                infos.update({k: v, f"_{k}": every})
+        infos.update(final_obs=info["final_observation"], _final_obs=term | trunc)
+        return obs, reward, term, trunc, infos

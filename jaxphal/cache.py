@@ -119,7 +119,8 @@ def _environment() -> str:
     )
 
 
-def _signature(args) -> str:
+def signature(args) -> str:
+    """The tree structure, shapes, dtypes and devices of `args` (part of a cache key)."""
     leaves, tree = jax.tree_util.tree_flatten(args)
     shapes = []
     for x in leaves:
@@ -131,7 +132,7 @@ def _signature(args) -> str:
 
 def key(name: str, args, static=()) -> str:
     """The cache key of program `name` with static arguments `static` for `args`."""
-    blob = "\n".join([name, repr(static), _signature(args), _environment()])
+    blob = "\n".join([name, repr(static), signature(args), _environment()])
     return hashlib.sha256(blob.encode()).hexdigest()[:32]
 
 
