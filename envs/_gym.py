@@ -103,8 +103,11 @@ class _Packing:
     """The adapters' lean dispatch: the params and the (key, env state) pair live on the
     device as one float64 vector each (`ravel_pytree`), so a step is one call of one
     compiled program with three array arguments, and its observation, reward, flags and
-    info come back as one array, in one transfer. (Passing the trees themselves costs
-    ~1.4 us per leaf and call: ~140 us for the phalange's ~100 leaves, a third of a step.)
+    info come back as one array, in one transfer each way (both explicit: a step runs
+    under `jax.transfer_guard("disallow")`). Passing the trees themselves cost ~1.4 us
+    per leaf and call (~140 us for the phalange's ~100 leaves), splitting the key outside
+    ~200 us, and a transfer per returned value ~70 us: a Gymnasium step took ~3x what
+    it takes now.
     """
 
     def __init__(self, env, params, state_shape, info_keys):
@@ -212,14 +215,14 @@ class PhalangeGymEnv(gym.Env):
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)
         self._carry, obs = self._reset(reset_key(self.np_random), self._packing.params)
-        return _obs(obs), {"t": 0.0}
+        return _obs(jax.device_get(obs)), {"t": 0.0}
 
     def step(self, action):
         if self._carry is None:
             raise RuntimeError("step() before reset()")
         a = _checked(action, self.action_space.shape)
-        self._carry, out = self._step(self._carry, a, self._packing.params)
-        obs, reward, term, trunc, info = self._packing.unpack(np.asarray(out))
+        self._carry, out = self._step(self._carry, jax.device_put(a), self._packing.params)
+        obs, reward, term, trunc, info = self._packing.unpack(jax.device_get(out))
         if self.render_mode == "human":
             self.render()
         return obs, float(reward), bool(term), bool(trunc), info
@@ -301,14 +304,14 @@ class PhalangeVectorEnv(VectorEnv):
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)
         self._carry, obs = self._reset(reset_key(self.np_random), self._packing.params)
-        return _obs(obs), {}
+        return _obs(jax.device_get(obs)), {}
 
     def step(self, actions):
         if self._carry is None:
             raise RuntimeError("step() before reset()")
         a = _checked(actions, self.action_space.shape)
-        self._carry, out = self._step(self._carry, a, self._packing.params)
-        obs, reward, term, trunc, info = self._packing.unpack(np.asarray(out))
+        self._carry, out = self._step(self._carry, jax.device_put(a), self._packing.params)
+        obs, reward, term, trunc, info = self._packing.unpack(jax.device_get(out))
         every = np.ones(self.num_envs, bool)
         infos = {}
         for k, v in info.items():

@@ -546,6 +546,26 @@ def test_gymnasium_env_pickles():
         assert r1 == r2
 
 
+def test_a_step_moves_one_array_each_way(monkeypatch):
+    """Lean dispatch: a Gymnasium step, of one env and of a vector env, runs under
+    `jax.transfer_guard("disallow")` (no implicit transfer: no value fetched on its own)
+    and downloads its results in one explicit transfer."""
+    env = gym.make(envs.IDS["PhalangeTrack"])
+    env.reset(seed=0)
+    venv = envs.PhalangeVectorEnv(3)
+    venv.reset(seed=0)
+    gets = []
+    device_get = jax.device_get
+    monkeypatch.setattr(jax, "device_get", lambda x: gets.append(x) or device_get(x))
+    with jax.transfer_guard("disallow"):
+        for _ in range(3):
+            obs, reward, *_ = env.step(env.action_space.sample())
+            assert np.isfinite(obs).all() and np.isfinite(reward)
+            obs, reward, *_ = venv.step(venv.action_space.sample())
+            assert np.isfinite(obs).all() and np.isfinite(reward).all()
+    assert len(gets) == 6 and all(isinstance(x, jax.Array) for x in gets)
+
+
 def test_record_video_writes_an_episode(tmp_path):
     """Gymnasium's RecordVideo (moviepy, a dev dependency) records a whole 600-step
     episode of rgb_array frames into one MP4 at the env's render_fps."""
