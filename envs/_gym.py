@@ -99,12 +99,21 @@ def _compiled(name: str, fn, args, env, layout, num_envs: int = 0):
     return compiled(f"env_{name}", jax.jit(fn), args, static=static)
 
 
+def _call(step, carry, action: np.ndarray, params):
+    """`step(carry, action, params)` with the action uploaded as the call's argument: the
+    one host-to-device transfer of a step, allowed for this call alone (an explicit
+    `jax.device_put` costs ~70 us here, more than the rest of the dispatch)."""
+    with jax.transfer_guard_host_to_device("allow"):
+        return step(carry, action, params)
+
+
 class _Packing:
     """The adapters' lean dispatch: the params and the (key, env state) pair live on the
     device as one float64 vector each (`ravel_pytree`), so a step is one call of one
     compiled program with three array arguments, and its observation, reward, flags and
-    info come back as one array, in one transfer each way (both explicit: a step runs
-    under `jax.transfer_guard("disallow")`). Passing the trees themselves cost ~1.4 us
+    info come back as one array, in one transfer each way (a step runs under
+    `jax.transfer_guard("disallow")`: the action's upload is allowed for its call alone,
+    the download is an explicit `jax.device_get`). Passing the trees themselves cost ~1.4 us
     per leaf and call (~140 us for the phalange's ~100 leaves), splitting the key outside
     ~200 us, and a transfer per returned value ~70 us: a Gymnasium step took ~3x what
     it takes now.
@@ -221,7 +230,7 @@ class PhalangeGymEnv(gym.Env):
         if self._carry is None:
             raise RuntimeError("step() before reset()")
         a = _checked(action, self.action_space.shape)
-        self._carry, out = self._step(self._carry, jax.device_put(a), self._packing.params)
+        self._carry, out = _call(self._step, self._carry, a, self._packing.params)
         obs, reward, term, trunc, info = self._packing.unpack(jax.device_get(out))
         if self.render_mode == "human":
             self.render()
@@ -310,7 +319,7 @@ class PhalangeVectorEnv(VectorEnv):
         if self._carry is None:
             raise RuntimeError("step() before reset()")
         a = _checked(actions, self.action_space.shape)
-        self._carry, out = self._step(self._carry, jax.device_put(a), self._packing.params)
+        self._carry, out = _call(self._step, self._carry, a, self._packing.params)
         obs, reward, term, trunc, info = self._packing.unpack(jax.device_get(out))
         every = np.ones(self.num_envs, bool)
         infos = {}

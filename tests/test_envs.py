@@ -548,8 +548,9 @@ def test_gymnasium_env_pickles():
 
 def test_a_step_moves_one_array_each_way(monkeypatch):
     """Lean dispatch: a Gymnasium step, of one env and of a vector env, runs under
-    `jax.transfer_guard("disallow")` (no implicit transfer: no value fetched on its own)
-    and downloads its results in one explicit transfer."""
+    `jax.transfer_guard("disallow")` (no implicit transfer but the action's upload, allowed
+    for the step's call alone: no value fetched on its own) and downloads its results in
+    one explicit transfer."""
     env = gym.make(envs.IDS["PhalangeTrack"])
     env.reset(seed=0)
     venv = envs.PhalangeVectorEnv(3)
