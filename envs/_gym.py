@@ -107,6 +107,12 @@ def _call(step, carry, action: np.ndarray, params):
         return step(carry, action, params)
 
 
+def _layout(tree):
+    """The tree structure, shapes and dtypes of `tree` (what a compiled program fixes)."""
+    leaves, structure = jax.tree_util.tree_flatten(tree)
+    return structure, [(np.shape(x), jnp.result_type(x)) for x in leaves]
+
+
 class _Packing:
     """The adapters' lean dispatch: the params and the (key, env state) pair live on the
     device as one float64 vector each (`ravel_pytree`), so a step is one call of one
@@ -121,11 +127,22 @@ class _Packing:
 
     def __init__(self, env, params, state_shape, info_keys):
         self.params, self.unravel_params = ravel_pytree(params)
+        self.params_layout = _layout(params)
         zeros = jax.tree_util.tree_map(lambda x: np.zeros(x.shape, x.dtype), state_shape)
         self.unravel_carry = ravel_pytree((jax.random.PRNGKey(0), zeros))[1]
         self.info_keys = sorted(k for k in info_keys if k != "final_observation")
         self.obs_size = env.obs_size
         self.layout = (params, state_shape)
+
+    def flat_params(self, params) -> jax.Array:
+        """`params` as the vector the compiled programs take (no recompile): they must
+        have the tree, shapes and dtypes of the params the env was made with."""
+        if _layout(params) != self.params_layout:
+            raise ValueError(
+                "params: expected an EnvParams with the tree, shapes and dtypes of the env's "
+                "own (make a new env for other ones)"
+            )
+        return ravel_pytree(params)[0]
 
     def carry(self, key, state) -> jax.Array:
         return ravel_pytree((key, state))[0]
@@ -155,7 +172,30 @@ class _Packing:
         return _obs(out[..., :n]), out[..., n], *flags, info
 
 
-class PhalangeGymEnv(gym.Env):
+class _Adapter:
+    """What both adapters share: the settable `params` and the read-only `state`."""
+
+    @property
+    def params(self):
+        """The functional env's `EnvParams`. Setting it takes effect from the next `reset`
+        or `step`, without recompiling; it must have the tree, shapes and dtypes of the
+        env's own (`env.make_params(...)` of the same env gives such)."""
+        return self._params
+
+    @params.setter
+    def params(self, value):
+        if hasattr(self, "_packing"):
+            self._packing.params = self._packing.flat_params(value)
+        self._params = value
+
+    @property
+    def state(self):
+        """The functional env's state (an `EnvState`, batched in the vector env; None
+        before `reset`)."""
+        return None if self._carry is None else self._packing.unravel_carry(self._carry)[1]
+
+
+class PhalangeGymEnv(_Adapter, gym.Env):
     """One functional env behind the Gymnasium API (`gymnasium.make("jaxphal/...-v0")`).
 
     Keyword arguments: `task` (a name of `ENVS`, e.g. "PhalangeTrack"), `render_mode`
@@ -201,11 +241,6 @@ class PhalangeGymEnv(gym.Env):
         self._reset = _compiled("reset", reset, args, env, pk.layout)
         args = (jax.eval_shape(reset, *args)[0], action, pk.params)
         self._step = _compiled("step", step, args, env, pk.layout)
-
-    @property
-    def state(self):
-        """The functional env's state (an `EnvState`; None before `reset`)."""
-        return None if self._carry is None else self._packing.unravel_carry(self._carry)[1]
 
     def __getstate__(self):
         """Picklable (for `pickle`, multiprocessing, checkpoints of a whole env): the
@@ -256,7 +291,7 @@ class PhalangeGymEnv(gym.Env):
             self._renderer = None
 
 
-class PhalangeVectorEnv(VectorEnv):
+class PhalangeVectorEnv(_Adapter, VectorEnv):
     """`num_envs` functional envs stepped by one jitted `vmap`
     (`gymnasium.make_vec(id, num_envs=N, vectorization_mode="vector_entry_point")`).
 
@@ -304,11 +339,6 @@ class PhalangeVectorEnv(VectorEnv):
         self._reset = _compiled("vector_reset", reset, args, env, pk.layout, n)
         args = (jax.eval_shape(reset, *args)[0], actions, pk.params)
         self._step = _compiled("vector_step", step, args, env, pk.layout, n)
-
-    @property
-    def state(self):
-        """The functional envs' batched state (an `EnvState`; None before `reset`)."""
-        return None if self._carry is None else self._packing.unravel_carry(self._carry)[1]
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)

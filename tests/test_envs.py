@@ -567,6 +567,25 @@ def test_a_step_moves_one_array_each_way(monkeypatch):
     assert len(gets) == 6 and all(isinstance(x, jax.Array) for x in gets)
 
 
+def test_setting_params_takes_effect_and_is_checked():
+    """`env.params = p` on a Gymnasium env steps as an env made with p (the compiled step
+    is reused), and params of another shape are refused with a one-line ValueError."""
+    env = gym.make(envs.IDS["PhalangeTrack"]).unwrapped
+    p = env.env.make_params(w_effort=0.5)
+    made = envs.PhalangeGymEnv(params=p)
+    a = np.zeros(4, np.float32)  # activations 0.5: an effort of 1
+    env.reset(seed=0)
+    default = env.step(a)[1]
+    env.params = p
+    for e in (env, made):
+        e.reset(seed=0)
+    changed, expected = env.step(a)[1], made.step(a)[1]
+    assert changed == expected and changed != default
+    with pytest.raises(ValueError, match="^params: expected an EnvParams with the tree"):
+        env.params = envs.FingerTrack().default_params
+    assert env.params is p
+
+
 def test_record_video_writes_an_episode(tmp_path):
     """Gymnasium's RecordVideo (moviepy, a dev dependency) records a whole 600-step
     episode of rgb_array frames into one MP4 at the env's render_fps."""
