@@ -529,14 +529,20 @@ def test_obs_layout_names_the_blocks(track):
     np.testing.assert_allclose(obs[at["force"]], r.f_se / params.f_max)
 
 
-def test_gymnasium_env_pickles():
+# The interop checks on the phalange in CI and on the finger (the same adapter code over
+# its 81-state plant, ~30 s of compiling each) in the slow suite.
+INTEROP = ["PhalangeTrack", pytest.param("FingerTrack", marks=pytest.mark.slow)]
+
+
+@pytest.mark.parametrize("task", INTEROP)
+def test_gymnasium_env_pickles(task):
     """`pickle.dumps(env)` of a made env (wrappers included): the copy carries the
     episode on exactly (its compiled programs are rebuilt from the cache)."""
     import pickle
 
-    env = gym.make("jaxphal/PhalangeTrack-v0")
+    env = gym.make(envs.IDS[task])
     env.reset(seed=3)
-    a = np.full(4, 0.2)
+    a = np.full(env.action_space.shape, 0.2)
     env.step(a)
     copy = pickle.loads(pickle.dumps(env))
     for _ in range(3):
@@ -544,6 +550,54 @@ def test_gymnasium_env_pickles():
         o2, r2, *_ = copy.step(a)
         np.testing.assert_array_equal(o1, o2)
         assert r1 == r2
+
+
+@pytest.mark.parametrize("task", INTEROP)
+def test_gymnasium_wrappers_step_the_env(task):
+    """Gymnasium's common wrappers over a made env: RescaleAction and ClipAction map and
+    clip the action as documented (the raw env given the mapped actions earns the same
+    rewards), TimeLimit truncates, RecordEpisodeStatistics sums the raw rewards of the
+    episode, NormalizeReward and NormalizeObservation return finite values from their
+    running statistics, FlattenObservation keeps the flat observation."""
+    from gymnasium import wrappers as w
+
+    n = 12
+    env = gym.make(envs.IDS[task])
+    zero, one = (np.full(env.action_space.shape, x, np.float32) for x in (0.0, 1.0))
+    rescaled = w.RescaleAction(env, zero, one)
+    env = w.TimeLimit(w.ClipAction(rescaled), n)  # ClipAction takes any action
+    env = w.FlattenObservation(
+        w.NormalizeObservation(w.NormalizeReward(w.RecordEpisodeStatistics(env)))
+    )
+    raw = gym.make(envs.IDS[task])
+    assert rescaled.action_space == gym.spaces.Box(0.0, 1.0, zero.shape, np.float32)
+    acts = np.random.default_rng(2).uniform(-0.5, 1.5, (n, *env.action_space.shape))
+    obs, _ = env.reset(seed=5)
+    raw.reset(seed=5)
+    raw_rewards, rewards = [], []
+    for i, a in enumerate(acts):
+        obs, r, term, trunc, info = env.step(a.astype(np.float32))
+        raw_rewards.append(raw.step(-1.0 + 2.0 * np.clip(a, 0.0, 1.0))[1])
+        rewards.append(r)
+        assert obs.shape == raw.observation_space.shape and np.isfinite(obs).all()
+        assert not term and trunc == (i == n - 1)
+    assert info["episode"]["l"] == n
+    assert info["episode"]["r"] == pytest.approx(sum(raw_rewards), rel=1e-6)
+    assert np.isfinite(rewards).all() and not np.allclose(rewards, raw_rewards)
+    assert env.get_wrapper_attr("obs_rms").count > n
+
+
+def test_env_instances_share_their_compiled_programs():
+    """A second env of the same task (its EnvParams options included: they are traced)
+    runs the first one's compiled programs, as does a vector env of the same size; another
+    task or size has its own."""
+    a, b = (gym.make(envs.IDS["PhalangeTrack"]).unwrapped for _ in range(2))
+    c = gym.make(envs.IDS["PhalangeTrack"], w_effort=0.5, obs_noise=0.01).unwrapped
+    assert a._step is b._step is c._step and a._reset is b._reset is c._reset
+    reach = gym.make(envs.IDS["PhalangeReach"]).unwrapped
+    assert reach._step is not a._step
+    v3, w3, v2 = envs.PhalangeVectorEnv(3), envs.PhalangeVectorEnv(3), envs.PhalangeVectorEnv(2)
+    assert v3._step is w3._step and v2._step is not v3._step
 
 
 def test_a_step_moves_one_array_each_way(monkeypatch):
@@ -586,19 +640,22 @@ def test_setting_params_takes_effect_and_is_checked():
     assert env.params is p
 
 
-def test_record_video_writes_an_episode(tmp_path):
-    """Gymnasium's RecordVideo (moviepy, a dev dependency) records a whole 600-step
-    episode of rgb_array frames into one MP4 at the env's render_fps."""
+@pytest.mark.parametrize("task", INTEROP)
+def test_record_video_writes_an_episode(task, tmp_path):
+    """Gymnasium's RecordVideo (moviepy, a dev dependency) records a whole episode of
+    rgb_array frames (600 steps on the phalange; the finger's ends when it leaves its
+    range) into one MP4 at the env's render_fps."""
     from gymnasium.wrappers import RecordVideo
     from moviepy import VideoFileClip
 
-    env = gym.make("jaxphal/PhalangeTrack-v0", render_mode="rgb_array")
+    env = gym.make(envs.IDS[task], render_mode="rgb_array")
     folder = tmp_path / "videos"
     env = RecordVideo(env, str(folder), episode_trigger=lambda e: e == 0, disable_logger=True)
     env.reset(seed=0)
+    a = np.full(env.action_space.shape, 0.1, np.float32)
     steps, done = 0, False
     while not done:
-        *_, terminated, truncated, _ = env.step(np.full(4, 0.1, np.float32))
+        *_, terminated, truncated, _ = env.step(a)
         steps, done = steps + 1, terminated or truncated
     env.close()
     (video,) = folder.glob("*.mp4")
@@ -615,12 +672,12 @@ import gymnasium as gym, numpy as np
 import jaxphal
 
 if __name__ == "__main__":
-    gym.make("jaxphal/PhalangeTrack-v0").reset(seed=0)  # JAX running before the fork
+    env_id = sys.argv[2]
+    gym.make(env_id).reset(seed=0)  # JAX running before the fork
     kw = {"context": sys.argv[1]} if sys.argv[1] != "fork" else {}
-    v = gym.make_vec("jaxphal/PhalangeTrack-v0", num_envs=2, vectorization_mode="async",
-                     vector_kwargs=kw)
+    v = gym.make_vec(env_id, num_envs=2, vectorization_mode="async", vector_kwargs=kw)
     obs, _ = v.reset(seed=0)
-    s = gym.make_vec("jaxphal/PhalangeTrack-v0", num_envs=2, vectorization_mode="sync")
+    s = gym.make_vec(env_id, num_envs=2, vectorization_mode="sync")
     ref, _ = s.reset(seed=0)
     assert np.array_equal(obs, ref)
     print("async ok")
@@ -628,8 +685,15 @@ if __name__ == "__main__":
 """
 
 
-@pytest.mark.parametrize("context", ["spawn", "fork"])
-def test_async_vector_mode_spawns_or_refuses_fork(context, tmp_path):
+@pytest.mark.parametrize(
+    ("context", "task"),
+    [
+        ("spawn", "PhalangeTrack"),
+        ("fork", "PhalangeTrack"),
+        pytest.param("spawn", "FingerTrack", marks=pytest.mark.slow),
+    ],
+)
+def test_async_vector_mode_spawns_or_refuses_fork(context, task, tmp_path):
     """Gymnasium's async vector mode works with a spawn context (and matches the sync
     mode); with the default fork context the workers refuse in one clear line instead of
     deadlocking in JAX."""
@@ -639,7 +703,10 @@ def test_async_vector_mode_spawns_or_refuses_fork(context, tmp_path):
     script = tmp_path / "async_probe.py"
     script.write_text(ASYNC)
     r = subprocess.run(
-        [sys.executable, str(script), context], capture_output=True, text=True, timeout=300
+        [sys.executable, str(script), context, envs.IDS[task]],
+        capture_output=True,
+        text=True,
+        timeout=300,
     )
     if context == "spawn":
         assert r.returncode == 0 and "async ok" in r.stdout, r.stderr[-2000:]
