@@ -716,35 +716,42 @@ def test_async_vector_mode_spawns_or_refuses_fork(context, task, tmp_path):
         assert "vector_kwargs={'context': 'spawn'}" in r.stderr
 
 
-def test_gymnax_adapter_runs_in_gymnax_wrappers():
+@pytest.mark.parametrize("task", INTEROP)
+def test_gymnax_adapter_runs_in_gymnax_wrappers(task):
     """`envs.as_gymnax`: gymnax's LogWrapper and FlattenObservationWrapper in a jitted
     `lax.scan` (a float32 carry, with float64 on for the process), GymnaxToGymWrapper and
-    GymnaxToVectorGymWrapper; one 6 s episode ends by truncation after 600 steps."""
+    GymnaxToVectorGymWrapper. On the phalange one 6 s episode ends by truncation after
+    600 steps; the finger, which leaves its range holding this action, ends its episodes
+    where the env's flags say."""
     pytest.importorskip(
         "gymnax", reason="gymnax is optional (gymnax 1.1 pins gymnasium < 1.4; not in CI)"
     )
     from gymnax.wrappers.gym import GymnaxToGymWrapper, GymnaxToVectorGymWrapper
     from gymnax.wrappers.purerl import FlattenObservationWrapper, LogWrapper
 
-    env = envs.as_gymnax(envs.PhalangeTrack())
+    inner = envs.ENVS[task]()
+    env = envs.as_gymnax(inner)
     params = env.default_params
-    assert env.observation_space(params).shape == (envs.OBS_SIZE,)
+    assert env.observation_space(params).shape == (inner.obs_size,)
+    a = jnp.full(inner.num_actions, 0.1, jnp.float32)
     w = LogWrapper(FlattenObservationWrapper(env))
     carry = w.reset(jax.random.PRNGKey(0), params)
 
     def body(c, k):
-        obs, state, r, term, trunc, info = w.step(k, c[1], jnp.full(4, 0.1, jnp.float32), params)
-        return (obs, state), (r, trunc, info["returned_episode"])
+        obs, state, r, term, trunc, info = w.step(k, c[1], a, params)
+        return (obs, state), (r, term | trunc, trunc, info["returned_episode"])
 
     keys = jax.random.split(jax.random.PRNGKey(1), 700)
-    (obs, _), (r, trunc, ended) = jax.jit(lambda c: jax.lax.scan(body, c, keys))(carry)
-    assert obs.dtype == r.dtype == jnp.float32
-    assert np.nonzero(np.asarray(ended))[0].tolist() == [599] and bool(trunc[599])
+    (obs, _), (r, done, trunc, ended) = jax.jit(lambda c: jax.lax.scan(body, c, keys))(carry)
+    assert obs.dtype == r.dtype == jnp.float32 and np.isfinite(np.asarray(r)).all()
+    assert np.array_equal(np.asarray(ended), np.asarray(done)) and np.asarray(done).any()
+    if task == "PhalangeTrack":
+        assert np.nonzero(np.asarray(ended))[0].tolist() == [599] and bool(trunc[599])
     g = GymnaxToGymWrapper(env, params)
-    assert g.reset(seed=0)[0].shape == (envs.OBS_SIZE,)
+    assert g.reset(seed=0)[0].shape == (inner.obs_size,)
     v = GymnaxToVectorGymWrapper(env, num_envs=3, params=params)
     v.reset(seed=0)
-    assert v.step(np.full((3, 4), 0.1))[0].shape == (3, envs.OBS_SIZE)
+    assert v.step(np.full((3, inner.num_actions), 0.1))[0].shape == (3, inner.obs_size)
 
 
 # ---------------------------------------------------------------- variants (EnvParams)
