@@ -554,9 +554,10 @@ def test_gymnasium_env_pickles(task):
 
 @pytest.mark.parametrize("task", INTEROP)
 def test_gymnasium_wrappers_step_the_env(task):
-    """Gymnasium's common wrappers over a made env: RescaleAction and ClipAction map and
-    clip the action as documented (the raw env given the mapped actions earns the same
-    rewards), TimeLimit truncates, RecordEpisodeStatistics sums the raw rewards of the
+    """Gymnasium's common wrappers over a made env: RescaleAction maps [0, 1] onto the
+    env's [-1, 1] and actions outside it end clipped (ClipAction in front; the env and
+    RescaleAction clip too), so the bare env given the mapped actions earns the same
+    rewards; TimeLimit truncates, RecordEpisodeStatistics sums the bare rewards of the
     episode, NormalizeReward and NormalizeObservation return finite values from their
     running statistics, FlattenObservation keeps the flat observation."""
     from gymnasium import wrappers as w
