@@ -591,14 +591,14 @@ def test_gymnasium_wrappers_step_the_env(task):
 def test_env_instances_share_their_compiled_programs():
     """A second env of the same task (its EnvParams options included: they are traced)
     runs the first one's compiled programs, as does a vector env of the same size; another
-    task or size has its own."""
+    task has its own. (Only programs that other tests of this file compile too.)"""
     a, b = (gym.make(envs.IDS["PhalangeTrack"]).unwrapped for _ in range(2))
     c = gym.make(envs.IDS["PhalangeTrack"], w_effort=0.5, obs_noise=0.01).unwrapped
     assert a._step is b._step is c._step and a._reset is b._reset is c._reset
     reach = gym.make(envs.IDS["PhalangeReach"]).unwrapped
     assert reach._step is not a._step
-    v3, w3, v2 = envs.PhalangeVectorEnv(3), envs.PhalangeVectorEnv(3), envs.PhalangeVectorEnv(2)
-    assert v3._step is w3._step and v2._step is not v3._step
+    v, w = envs.PhalangeVectorEnv(3), envs.PhalangeVectorEnv(3)
+    assert v._step is w._step and v._step is not a._step
 
 
 def test_a_step_moves_one_array_each_way(monkeypatch):
