@@ -82,6 +82,20 @@ def _after(x, dep):
     return x + 0.0 * dep
 
 
+def jacobian_by_parts(fn, parts, n: int | None = None):
+    """fn(parts) (a 1-D array) and its Jacobian with respect to the first `n` (default
+    all) of the 1-D `parts`, concatenated: one linearisation per part with the others
+    held fixed, so each part's linear map leaves out every operation that does not
+    depend on that part (the models' fields split by state variable: docs/performance.md)."""
+    n = len(parts) if n is None else n
+    value, columns = None, []
+    for i in range(n):
+        z0 = parts[i]
+        value, lin = jax.linearize(lambda z, i=i: fn((*parts[:i], z, *parts[i + 1 :])), z0)
+        columns.append(jax.vmap(lin, out_axes=1)(jnp.eye(z0.size, dtype=z0.dtype)))
+    return value, jnp.concatenate(columns, axis=1)
+
+
 class RodasInterpolation(dfx.AbstractLocalInterpolation):
     """RODAS's dense output over a step [t0, t1], order 3 and built from the stages:
     y(t0 + s h) = (1 - s) y0 + s (y1 + (1 - s) (c2 + s c3)) (Hairer & Wanner, Sec.
@@ -182,18 +196,12 @@ class Rodas4(dfx.AbstractAdaptiveSolver):
             return f0, jax.vmap(lin, out_axes=1)(jnp.eye(n_cols + 1, y0.size + 1, dtype=y0.dtype))
         bounds = (0, *self.blocks, y0.size)
         parts = [y0[lo:hi] for lo, hi in zip(bounds, bounds[1:])]
-        values, columns = [], []
-        for i in range(len(self.blocks)):  # block i varies (block 0 with t), the rest fixed
-
-            def f_i(z, i=i):
-                t, z = (z[0], z[1:]) if i == 0 else (t0[0], z)
-                return self.block_field(t, (*parts[:i], z, *parts[i + 1 :]), args)
-
-            z0 = jnp.concatenate([t0, parts[0]]) if i == 0 else parts[i]
-            value, lin = jax.linearize(f_i, z0)
-            values.append(value)
-            columns.append(jax.vmap(lin, out_axes=1)(jnp.eye(z0.size, dtype=y0.dtype)))
-        return values[0], jnp.concatenate(columns, axis=1)
+        # t joins the first part; the quadrature (the last part) gets no columns.
+        parts = [jnp.concatenate([t0, parts[0]]), *parts[1:]]
+        n = len(parts) - 1
+        return jacobian_by_parts(
+            lambda ps: self.block_field(ps[0][0], (ps[0][1:], *ps[1:]), args), parts, n
+        )
 
     def step(self, terms, t0, t1, y0, args, solver_state, made_jump):
         del solver_state, made_jump
@@ -225,7 +233,7 @@ class Rodas4(dfx.AbstractAdaptiveSolver):
         return terms.vf(t0, y0, args)
 
 
-def ros2(f, t0, y0, dt, n_sub: int, kinks=(), flag_iters: int = 2):
+def ros2(f, t0, y0, dt, n_sub: int, kinks=(), flag_iters: int = 2, jacobian=None):
     """y(t0 + dt) from the 1-D state y0 by `n_sub` ROS2 substeps of f(t, y) = dy/dt.
 
     ROS2 is the two-stage L-stable Rosenbrock-W method of Verwer, Spee, Blom and
@@ -249,12 +257,15 @@ def ros2(f, t0, y0, dt, n_sub: int, kinks=(), flag_iters: int = 2):
     argument y_n or y_n + h k1, iterated `flag_iters` times) and solves
     (A - gamma h C diag(m) E^T) k = r by the Woodbury identity: one k x k solve per flag
     pattern. The flags change stability, not the order.
+
+    `jacobian(y)`, if given, is df/dy(t0, y) (say from `jacobian_by_parts`); the default is
+    `jax.jacfwd` of f.
     """
     h = dt / n_sub
     gh = _GAMMA_ROS2 * h
     idx = np.asarray(kinks, dtype=int)
     eye = jnp.eye(y0.size, dtype=y0.dtype)
-    jac_at = lambda y: jax.jacfwd(lambda z: f(t0, z))(y)  # noqa: E731
+    jac_at = jacobian or (lambda y: jax.jacfwd(lambda z: f(t0, z))(y))
     if idx.size == 0:
         lu = lu_factor(eye - gh * jac_at(y0))
 

@@ -37,7 +37,7 @@ from ._dynamics import (
     tmatvec,
 )
 from ._params import Params
-from ._rosenbrock import ros2
+from ._rosenbrock import jacobian_by_parts, ros2
 
 __all__ = [
     "Body",
@@ -187,17 +187,33 @@ def virtual_tendons(y: VirtualPhalange, params: Params):
 
 
 def _advance(y, field, t0, dt, n_sub, body, kinked=None):
-    """`ros2` on the flat state of `y` (a PyTree; `field(t, y)` its rates), then one
-    Newton-Schulz step of the rotation `body(y).rot` towards the nearest rotation,
-    R (3 I - R^T R) / 2 (a fixed-step scheme drifts off R^T R = I)."""
+    """`ros2` on the flat state of `y` (a PyTree; `field(t, y)` its rates), its
+    Jacobian linearised leaf by leaf (`jacobian_by_leaves`), then one Newton-Schulz step
+    of the rotation `body(y).rot` towards the nearest rotation, R (3 I - R^T R) / 2 (a
+    fixed-step scheme drifts off R^T R = I)."""
     flat, unravel = ravel_pytree(y)
     kinks = () if kinked is None else _indices(y, kinked)
-    y = unravel(
-        ros2(lambda t, z: ravel_pytree(field(t, unravel(z)))[0], t0, flat, dt, n_sub, kinks)
-    )
+    jacobian = jacobian_by_leaves(lambda x: ravel_pytree(field(t0, x))[0], y)
+    flat_field = lambda t, z: ravel_pytree(field(t, unravel(z)))[0]  # noqa: E731
+    y = unravel(ros2(flat_field, t0, flat, dt, n_sub, kinks, jacobian=jacobian))
     rot = body(y).rot
     fixed = 0.5 * rot @ (3.0 * jnp.eye(3) - jnp.swapaxes(rot, -1, -2) @ rot)
     return eqx.tree_at(lambda x: body(x).rot, y, fixed)
+
+
+def jacobian_by_leaves(f: Callable, like) -> Callable:
+    """z -> df/dz for f(tree) (1-D) of a PyTree shaped as `like`, z its flat form
+    (`ravel_pytree` order): one linearisation per leaf with the others held fixed
+    (`jacobian_by_parts`), so a tangent in, say, an MTU's PE extension runs through
+    that MTU's few terms, not the whole field as in one `jax.jacfwd`."""
+    leaves, tree = jax.tree_util.tree_flatten(like)
+    bounds = np.cumsum([np.size(x) for x in leaves])[:-1].tolist()
+
+    def of_parts(parts):
+        z = [p.reshape(np.shape(x)) for p, x in zip(parts, leaves)]
+        return f(jax.tree_util.tree_unflatten(tree, z))
+
+    return lambda z: jacobian_by_parts(of_parts, jnp.split(z, bounds))[1]
 
 
 def _indices(y, where) -> np.ndarray:

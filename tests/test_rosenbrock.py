@@ -203,3 +203,28 @@ def test_model_jacobian_is_block_lower_triangular(case):
         )
         np.testing.assert_allclose(jac_t_b, jac_t, rtol=1e-12, atol=1e-12 * np.abs(jac).max())
         np.testing.assert_allclose(f0_b, f0, rtol=1e-13, atol=1e-13 * np.abs(f0).max())
+
+
+@pytest.mark.parametrize("config", ["flexion", "finger"])
+def test_plant_jacobian_by_leaves_matches_jacfwd(config):
+    """The env integrator's Jacobian (`jaxphal.plant.jacobian_by_leaves`: the plant's
+    field linearised one state variable at a time, the others held fixed) equals one
+    `jax.jacfwd` of the flat field, at a state off rest (MTUs taut and slack)."""
+    from jax.flatten_util import ravel_pytree
+
+    import jaxphal
+    from jaxphal import plant
+
+    params = jaxphal.load_config(config).params
+    y0 = plant.rest(params)
+    flat0, unravel = ravel_pytree(y0)
+    rng = np.random.default_rng(0)
+    flat = flat0 + 1e-3 * rng.normal(size=flat0.shape) * (1.0 + np.abs(flat0))
+    f_cf = jnp.asarray(rng.uniform(0.0, 0.05, params.n_mtu))
+    rates = lambda y: ravel_pytree(plant.rates(y, f_cf, params))[0]  # noqa: E731
+    dense = np.asarray(jax.jit(jax.jacfwd(lambda z: rates(unravel(z))))(flat))
+    by_leaves = np.asarray(jax.jit(plant.jacobian_by_leaves(rates, y0))(flat))
+    q_se = np.asarray(unravel(flat).mtu.q_se)
+    assert np.any(q_se > 0) and np.any(q_se < 0)
+    assert len(jax.tree_util.tree_leaves(y0)) == 8 and np.count_nonzero(dense) > flat.size
+    np.testing.assert_allclose(by_leaves, dense, rtol=1e-12, atol=1e-12 * np.abs(dense).max())
