@@ -470,14 +470,25 @@ class PhalangeEnv:
         step_cost = jnp.minimum(error, params.error_cap) + params.w_effort * effort
         left = jnp.maximum(self.num_steps(params) - steps, 0).astype(params.dt.dtype)
         reward = -params.dt * jnp.where(terminated, rate * (1.0 + left), step_cost)
-        info = {
+        info = self._info(errors, terminated, effort, reason, t)
+        obs = self.observe(new, params, None if key is None else jax.random.fold_in(key, 2))
+        return obs, new, reward, terminated, truncated, info
+
+    @staticmethod
+    def _info(errors: dict, terminated, effort, reason, t) -> dict:
+        return {
             **{k: jnp.where(terminated, jnp.nan, v) for k, v in errors.items()},
             "effort": effort,
             "termination_reason": reason,
             "t": t,
         }
-        obs = self.observe(new, params, None if key is None else jax.random.fold_in(key, 2))
-        return obs, new, reward, terminated, truncated, info
+
+    def info_like(self, state: EnvState, params: EnvParams) -> dict:
+        """An `info` of `step_env`'s structure for `state`, without the step's plant
+        (for `jax.eval_shape`: tracing a step costs seconds)."""
+        errors = self.error(state, params)[1]
+        effort = jnp.sum(state.last_action**2)
+        return self._info(errors, False, effort, self.divergence(state, params), state.t)
 
     # ------------------------------------------------------------------ pieces
     def error(self, state: EnvState, params: EnvParams) -> tuple[Float[Array, ""], dict]:

@@ -223,7 +223,7 @@ class PhalangeGymEnv(_Adapter, gym.Env):
         env, params, key = self.env, self.params, jax.random.PRNGKey(0)
         state = jax.eval_shape(env.reset, key, params)[1]
         action = jax.ShapeDtypeStruct(self.action_space.shape, jnp.float64)
-        info = jax.eval_shape(env.step_env, key, state, action, params)[5]
+        info = jax.eval_shape(env.info_like, state, params)
         pk = self._packing = _Packing(env, params, state, info)
 
         def reset(key, p):
@@ -321,7 +321,7 @@ class PhalangeVectorEnv(_Adapter, VectorEnv):
         vstep = jax.vmap(env.step, (0, 0, 0, None))
         state = jax.eval_shape(vreset, jax.random.split(key, n), params)[1]
         actions = jax.ShapeDtypeStruct(self.action_space.shape, jnp.float64)  # activations
-        info = jax.eval_shape(vstep, jax.random.split(key, n), state, actions, params)[5]
+        info = jax.eval_shape(env.info_like, jax.eval_shape(env.reset, key, params)[1], params)
         pk = self._packing = _Packing(env, params, state, info)
 
         def reset(key, p):

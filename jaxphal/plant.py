@@ -208,10 +208,10 @@ def jacobian_by_leaves(f: Callable, like) -> Callable:
     that MTU's few terms, not the whole field as in one `jax.jacfwd`."""
     leaves, tree = jax.tree_util.tree_flatten(like)
     bounds = np.cumsum([np.size(x) for x in leaves])[:-1].tolist()
+    f_leaves = jax.jit(lambda *z: f(jax.tree_util.tree_unflatten(tree, z)))
 
     def of_parts(parts):
-        z = [p.reshape(np.shape(x)) for p, x in zip(parts, leaves)]
-        return f(jax.tree_util.tree_unflatten(tree, z))
+        return f_leaves(*(p.reshape(np.shape(x)) for p, x in zip(parts, leaves)))
 
     return lambda z: jacobian_by_parts(of_parts, jnp.split(z, bounds))[1]
 

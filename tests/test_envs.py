@@ -253,6 +253,25 @@ def test_spaces_follow_the_physics(task):
 
 
 @pytest.mark.parametrize(
+    "task",
+    [t if t.startswith("Phalange") else pytest.param(t, marks=pytest.mark.slow) for t in envs.ENVS],
+)
+def test_info_like_has_the_structure_of_a_steps_info(task):
+    """What the Gymnasium adapters size their packed info by (`info_like`, no step
+    traced) has the keys, shapes and dtypes of `step_env`'s info."""
+    env = envs.ENVS[task]()
+    params = env.default_params
+    key = jax.random.PRNGKey(0)
+    state = jax.eval_shape(env.reset, key, params)[1]
+    action = jax.ShapeDtypeStruct((env.num_actions,), jnp.float64)
+    info = jax.eval_shape(env.step_env, key, state, action, params)[5]
+    like = jax.eval_shape(env.info_like, state, params)
+    assert {k: (v.shape, v.dtype) for k, v in like.items()} == {
+        k: (v.shape, v.dtype) for k, v in info.items()
+    }
+
+
+@pytest.mark.parametrize(
     "overrides, message",
     [
         ({"dt": 0.0}, "make_params: dt: must be > 0, got 0.0"),
