@@ -162,24 +162,16 @@ class Rodas4(dfx.AbstractAdaptiveSolver):
         """solve(r) = W^-1 r for W = I / (gamma h) - jac, block by block."""
         n = jac.shape[0]
         bounds = self.blocks or (n,)
-        spans = list(zip((0, *bounds[:-1]), bounds))
-        factors = []
-        for lo, hi in spans:
-            w = jnp.eye(hi - lo, dtype=jac.dtype) / (_GAMMA * h) - jac[lo:hi, lo:hi]
-            if factors:
-                w = _after(w, factors[-1][0][0, 0])
-            factors.append(lu_factor(w, self.batching))
+        eye = jnp.eye(n, dtype=jac.dtype) / (_GAMMA * h)
+        solve_blocks = _block_lower(
+            lambda lo, hi: eye[lo:hi, lo:hi] - jac[lo:hi, lo:hi],
+            lambda lo, hi: jac[lo:hi, :lo],
+            bounds,
+            self.batching,
+        )
 
         def solve(r):
-            if len(factors) > 1:
-                r = _after(r, factors[-1][0][0, 0])
-            xs = []
-            for (lo, hi), lu in zip(spans, factors):
-                ri = r[lo:hi]
-                if xs:  # + J[block, :lo] x[:lo], written out (no batched dot)
-                    ri = ri + jnp.sum(jac[lo:hi, :lo] * jnp.concatenate(xs), axis=1)
-                xs.append(lu_solve(lu, ri, self.batching))
-            x = jnp.concatenate(xs)
+            x = solve_blocks(r)
             if bounds[-1] < n:  # the quadrature: W = I / (gamma h) there
                 tail = r[bounds[-1] :] + jnp.sum(jac[bounds[-1] :] * x, axis=1)
                 x = jnp.concatenate([x, (_GAMMA * h) * tail])
@@ -233,7 +225,34 @@ class Rodas4(dfx.AbstractAdaptiveSolver):
         return terms.vf(t0, y0, args)
 
 
-def ros2(f, t0, y0, dt, n_sub: int, kinks=(), flag_iters: int = 2, jacobian=None):
+def _block_lower(diagonal, below, bounds, batching: str = "vmap"):
+    """solve(r) = W^-1 r[:bounds[-1]] for a W block lower triangular at `bounds` (0 <
+    b_1 < ... < b_m), given its diagonal blocks `diagonal(lo, hi)` = W[lo:hi, lo:hi] and
+    `below(lo, hi)` = -W[lo:hi, :lo]: the blocks factorised one after the other (see
+    `_after`), then forward substitution."""
+    spans = list(zip((0, *bounds[:-1]), bounds))
+    factors = []
+    for lo, hi in spans:
+        w = diagonal(lo, hi)
+        if factors:
+            w = _after(w, factors[-1][0][0, 0])
+        factors.append(lu_factor(w, batching))
+
+    def solve(r):
+        if len(factors) > 1:
+            r = _after(r, factors[-1][0][0, 0])
+        xs = []
+        for (lo, hi), lu in zip(spans, factors):
+            ri = r[lo:hi]
+            if xs:  # - W[block, :lo] x[:lo], written out (no batched dot)
+                ri = ri + jnp.sum(below(lo, hi) * jnp.concatenate(xs), axis=1)
+            xs.append(lu_solve(lu, ri, batching))
+        return jnp.concatenate(xs)
+
+    return solve
+
+
+def ros2(f, t0, y0, dt, n_sub: int, kinks=(), flag_iters: int = 2, jacobian=None, blocks=()):
     """y(t0 + dt) from the 1-D state y0 by `n_sub` ROS2 substeps of f(t, y) = dy/dt.
 
     ROS2 is the two-stage L-stable Rosenbrock-W method of Verwer, Spee, Blom and
@@ -259,7 +278,10 @@ def ros2(f, t0, y0, dt, n_sub: int, kinks=(), flag_iters: int = 2, jacobian=None
     pattern. The flags change stability, not the order.
 
     `jacobian(y)`, if given, is df/dy(t0, y) (say from `jacobian_by_parts`); the default is
-    `jax.jacfwd` of f.
+    `jax.jacfwd` of f. `blocks` (static bounds, with kinks) declares A block lower
+    triangular: y[:b_1] does not depend on the rest but through the kinks, and so on
+    (the plant's bodies feel their MTUs only through the SE tensions). A is then
+    factorised block by block, as in Rodas4.
     """
     h = dt / n_sub
     gh = _GAMMA_ROS2 * h
@@ -273,8 +295,11 @@ def ros2(f, t0, y0, dt, n_sub: int, kinks=(), flag_iters: int = 2, jacobian=None
             return lu_solve(lu, r)
     else:
         jac = jac_at(y0.at[idx].set(jnp.maximum(y0[idx], 1e-300)))
-        lu = lu_factor(eye - gh * jac.at[:, idx].set(0.0))
-        z = jax.vmap(lambda c: lu_solve(lu, c), 1, 1)(jac[:, idx])  # A^-1 C, (n, k)
+        a = eye - gh * jac.at[:, idx].set(0.0)
+        a_solve = _block_lower(
+            lambda lo, hi: a[lo:hi, lo:hi], lambda lo, hi: -a[lo:hi, :lo], (*blocks, y0.size)
+        )
+        z = jax.vmap(a_solve, 1, 1)(jac[:, idx])  # A^-1 C, (n, k)
         g = gh * z[idx]  # gamma h E^T A^-1 C, (k, k)
         eye_k = jnp.eye(idx.size, dtype=y0.dtype)
 
@@ -284,7 +309,7 @@ def ros2(f, t0, y0, dt, n_sub: int, kinks=(), flag_iters: int = 2, jacobian=None
         def stage(x, r):  # k with W k = r, the flags from q = x[kinks]
             # After z: vmapped, the two are batched LAPACK solves that XLA may run at
             # once, which deadlocks (a 64-env finger vector env hung in its first step).
-            u = lu_solve(lu, _after(r, z[:, 0]))
+            u = a_solve(_after(r, z[:, 0]))
             q, uq = x[idx], u[idx]
             m = q > 0
             for _ in range(flag_iters):

@@ -193,9 +193,13 @@ def _advance(y, field, t0, dt, n_sub, body, kinked=None):
     fixed-step scheme drifts off R^T R = I)."""
     flat, unravel = ravel_pytree(y)
     kinks = () if kinked is None else _indices(y, kinked)
+    # The bodies (first in the flat state) feel the MTUs only through the SE tensions,
+    # the kinks: A is block lower triangular.
+    blocks = () if kinked is None else (np.size(_indices(y, body)),)
+    assert not blocks or np.array_equal(_indices(y, body), np.arange(blocks[0]))
     jacobian = jacobian_by_leaves(lambda x: ravel_pytree(field(t0, x))[0], y)
     flat_field = lambda t, z: ravel_pytree(field(t, unravel(z)))[0]  # noqa: E731
-    y = unravel(ros2(flat_field, t0, flat, dt, n_sub, kinks, jacobian=jacobian))
+    y = unravel(ros2(flat_field, t0, flat, dt, n_sub, kinks, jacobian=jacobian, blocks=blocks))
     rot = body(y).rot
     fixed = 0.5 * rot @ (3.0 * jnp.eye(3) - jnp.swapaxes(rot, -1, -2) @ rot)
     return eqx.tree_at(lambda x: body(x).rot, y, fixed)

@@ -209,11 +209,13 @@ def test_model_jacobian_is_block_lower_triangular(case):
 def test_plant_jacobian_by_leaves_matches_jacfwd(config):
     """The env integrator's Jacobian (`jaxphal.plant.jacobian_by_leaves`: the plant's
     field linearised one state variable at a time, the others held fixed) equals one
-    `jax.jacfwd` of the flat field, at a state off rest (MTUs taut and slack)."""
+    `jax.jacfwd` of the flat field, at a state off rest (MTUs taut and slack), and has
+    the block structure `plant.advance` declares to ROS2."""
     from jax.flatten_util import ravel_pytree
 
     import jaxphal
     from jaxphal import plant
+    from jaxphal.plant import _indices
 
     params = jaxphal.load_config(config).params
     y0 = plant.rest(params)
@@ -228,3 +230,9 @@ def test_plant_jacobian_by_leaves_matches_jacfwd(config):
     assert np.any(q_se > 0) and np.any(q_se < 0)
     assert len(jax.tree_util.tree_leaves(y0)) == 8 and np.count_nonzero(dense) > flat.size
     np.testing.assert_allclose(by_leaves, dense, rtol=1e-12, atol=1e-12 * np.abs(dense).max())
+    # What `plant.advance` tells ROS2 (`blocks`): the bodies, first, depend on the MTUs
+    # only through the SE extensions (the kinks).
+    n_body = ravel_pytree(y0.real)[0].size
+    q_se = _indices(y0, lambda y: y.mtu.q_se)
+    others = np.setdiff1d(np.arange(n_body, flat.size), q_se)
+    assert np.any(dense[:n_body, q_se]) and not np.any(dense[:n_body, others])
