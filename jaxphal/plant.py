@@ -221,7 +221,7 @@ def jacobian_by_leaves(f: Callable, like) -> Callable:
 
 
 def _indices(y, where) -> np.ndarray:
-    """Positions of the leaf `where(y)` in `ravel_pytree(y)` (static)."""
+    """Positions of `where(y)` (a leaf or a sub-tree) in `ravel_pytree(y)` (static)."""
     mask = jax.tree_util.tree_map(lambda a: np.zeros(np.shape(a), bool), y)
-    mask = eqx.tree_at(where, mask, np.ones(np.shape(where(y)), bool))
+    mask = eqx.tree_at(where, mask, jax.tree_util.tree_map(np.logical_not, where(mask)))
     return np.flatnonzero(np.concatenate([np.ravel(a) for a in jax.tree_util.tree_leaves(mask)]))

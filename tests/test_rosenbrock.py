@@ -233,6 +233,7 @@ def test_plant_jacobian_by_leaves_matches_jacfwd(config):
     # What `plant.advance` tells ROS2 (`blocks`): the bodies, first, depend on the MTUs
     # only through the SE extensions (the kinks).
     n_body = ravel_pytree(y0.real)[0].size
+    assert np.array_equal(_indices(y0, lambda y: y.real), np.arange(n_body))
     q_se = _indices(y0, lambda y: y.mtu.q_se)
     others = np.setdiff1d(np.arange(n_body, flat.size), q_se)
     assert np.any(dense[:n_body, q_se]) and not np.any(dense[:n_body, others])
