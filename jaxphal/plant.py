@@ -212,6 +212,7 @@ def jacobian_by_leaves(f: Callable, like) -> Callable:
     that MTU's few terms, not the whole field as in one `jax.jacfwd`."""
     leaves, tree = jax.tree_util.tree_flatten(like)
     bounds = np.cumsum([np.size(x) for x in leaves])[:-1].tolist()
+    # Jitted, so f is traced once and each leaf's linearisation starts from its jaxpr.
     f_leaves = jax.jit(lambda *z: f(jax.tree_util.tree_unflatten(tree, z)))
 
     def of_parts(parts):
