@@ -856,6 +856,12 @@ def build_parser() -> argparse.ArgumentParser:
         help="the Python of a venv with MyoSuite (it needs gymnasium < 1.3): the env "
         "section then times MyoSuite's finger env in it, in rounds with jaxphal's",
     )
+    p.add_argument(
+        "--profile",
+        metavar="DIR",
+        help="run each section under XLA's profiler: a trace per section in DIR "
+        "(TensorBoard, Perfetto) and its compiled programs' time by kind of XLA op",
+    )
     p.set_defaults(func=cmd_bench)
 
     p = sub.add_parser(

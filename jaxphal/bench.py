@@ -26,15 +26,22 @@ Sections (``--only``):
 - ``gains`` (only with ``--only``: tens of minutes): the K_P x R_D gain range of every
   case, swept in one pass and with slow members re-run, steps per member and the
   single-solve times of the paper's gains, the median member and the slowest.
-Timings are best-of-N wall clock on this machine.
+Timings are best-of-N wall clock on this machine. With ``--profile DIR`` each section
+also runs under XLA's profiler (a trace per section under DIR, for TensorBoard or
+Perfetto) and prints where its compiled programs spent their time, by kind of XLA op
+(`op_times`).
 """
 
 from __future__ import annotations
 
+import collections
 import dataclasses
+import gzip
 import importlib.metadata
 import importlib.util
 import itertools
+import json
+import re
 import sys
 import time
 from pathlib import Path
@@ -624,6 +631,56 @@ def bench_finger(args) -> dict:
     return rows
 
 
+def op_times(trace_dir) -> dict[str, tuple[float, int]]:
+    """{kind: (self time [s], count)} of what ran inside compiled programs in the newest
+    trace under `trace_dir` (`jax.profiler.trace(trace_dir, create_perfetto_trace=True)`),
+    largest first. An XLA op's kind is its HLO instruction's name less its number (`lu`,
+    `triangular_solve`, `while`, `copy`, `ynn_fusion`: dots in YNNPACK, `loop_fusion`,
+    ...); `runtime` is the rest: the executor's and PjRt's own time. A `while` counts its own
+    overhead, not its body's ops. Profiling costs ~1 us per op: compare kinds within one
+    trace, not its times with an unprofiled run."""
+    paths = sorted(Path(trace_dir).glob("plugins/profile/*/perfetto_trace.json.gz"))
+    if not paths:
+        return {}
+    events = [
+        e
+        for e in json.load(gzip.open(paths[-1]))["traceEvents"]
+        if e.get("ph") == "X" and not e["name"].endswith("(wait for completion)")
+    ]
+    events.sort(key=lambda e: (e["pid"], e["tid"], e["ts"], -e["dur"]))
+    times, counts = collections.Counter(), collections.Counter()
+    stack, thread = [], None  # (event, inside a program, kind)
+    for e in events:
+        if (e["pid"], e["tid"]) != thread:
+            stack, thread = [], (e["pid"], e["tid"])
+        while stack and stack[-1][0]["ts"] + stack[-1][0]["dur"] <= e["ts"]:
+            stack.pop()
+        name = e["name"]
+        root = name.startswith(("ThunkExecutor::Execute", "CommonPjRtLoadedExecutable::Execute"))
+        inside = root or bool(stack and stack[-1][1])
+        if stack and stack[-1][1]:
+            times[stack[-1][2]] -= e["dur"]
+        op = re.sub(r"^end: |\.\d+$", "", name)
+        kind = op if re.fullmatch(r"[a-z][a-z0-9_\-]*", op) else "runtime"  # HLO names
+        if inside:
+            times[kind] += e["dur"]
+            counts[kind] += not name.startswith("end: ")
+        stack.append((e, inside, kind))
+    return {k: (t * 1e-6, counts[k]) for k, t in times.most_common()}
+
+
+def _print_op_times(name: str, trace_dir) -> dict:
+    times = op_times(trace_dir)
+    total = sum(t for t, _ in times.values())
+    if not total:
+        print(f"\n== {name}: no compiled program ran in this process")
+        return times
+    print(f"\n== {name}: time in compiled programs by kind of XLA op (profiled: {total:.3f} s)")
+    for kind, (t, n) in itertools.islice(times.items(), 12):
+        print(f"  {kind:40s} {t:9.4f} s {100 * t / total:5.1f} % {n:9d} ops")
+    return times
+
+
 SECTIONS = {
     "startup": bench_startup,
     "simulate": bench_simulate,
@@ -644,7 +701,13 @@ def main(args, sections=SECTIONS) -> int:
         raise ConfigError(f"--only: unknown section {unknown[0]!r}; expected {', '.join(sections)}")
     report = {"versions": versions(), "device": str(jax.devices()[0])}
     for name in only:
-        report[name] = sections[name](args)
+        if getattr(args, "profile", None) is None:
+            report[name] = sections[name](args)
+            continue
+        trace_dir = Path(args.profile) / name
+        with jax.profiler.trace(str(trace_dir), create_perfetto_trace=True):
+            report[name] = sections[name](args)
+        report.setdefault("op_times", {})[name] = _print_op_times(name, trace_dir)
     if args.json:
         from .files import write_json
 

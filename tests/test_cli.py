@@ -222,6 +222,35 @@ def test_bench_bad_options_get_one_line_errors(capsys, argv, key):
     _one_line_error(err, key)
 
 
+def test_bench_profile_reports_time_by_kind_of_xla_op(tmp_path, capsys):
+    """`--profile`: each section under XLA's profiler, then its compiled programs' ops
+    by kind, counted as they ran (a toy section: three solves of one LU and two
+    triangular solves each)."""
+    import argparse
+
+    import jax
+    import jax.numpy as jnp
+
+    from jaxphal import bench
+    from jaxphal._linalg import lu_factor, lu_solve
+
+    solve = jax.jit(lambda a, b: lu_solve(lu_factor(a), b))
+    a, b = jnp.eye(5) + 0.1 * jnp.arange(25.0).reshape(5, 5), jnp.ones(5)
+    jax.block_until_ready(solve(a, b))
+
+    def toy(args):
+        return [float(solve(a, b)[0]) for _ in range(3)]
+
+    args = argparse.Namespace(only="toy", json=None, profile=str(tmp_path))
+    assert bench.main(args, {"toy": toy}) == 0
+    times = bench.op_times(tmp_path / "toy")
+    assert times["lu"][1] == 3 and times["triangular_solve"][1] == 6
+    assert all(t >= 0 for t, _ in times.values())
+    out = capsys.readouterr().out
+    assert "== toy: time in compiled programs by kind of XLA op" in out
+    assert any(line.split()[:1] == ["triangular_solve"] for line in out.splitlines())
+
+
 def test_config_round_trip(tmp_path):
     for case in ("flexion", "adduction", "circumduction"):
         cfg = jp.load_config(config_path(case))
