@@ -69,9 +69,10 @@ def _tight_fns(case, extra=(), **kw):
     return jax.jit(lambda z: loss(z, "forward")), jax.jit(jax.jacfwd(lambda z: loss(z, "forward")))
 
 
-def _check_against_fd(case, zs, extra=(), h=1e-3, **kw):
+def _check_against_fd(case, zs, extra=(), h=1e-3, component_rtol=GRAD_RTOL, **kw):
     """AD against central differences with step `h` in each component of z (relative:
-    log gains), at each z of `zs`."""
+    log gains), at each z of `zs`: within GRAD_RTOL of the largest component, and each
+    resolvable one within `component_rtol` of itself."""
     f, g = _tight_fns(case, extra, **kw)
     for z in zs:
         ad = np.asarray(g(z))
@@ -80,7 +81,7 @@ def _check_against_fd(case, zs, extra=(), h=1e-3, **kw):
         scale = np.abs(fd).max()
         assert np.abs(ad - fd).max() <= GRAD_RTOL * scale, (case, z, ad, fd)
         for i in np.nonzero(np.abs(fd) >= RESOLVABLE * scale)[0]:
-            assert abs(ad[i] - fd[i]) <= GRAD_RTOL * abs(fd[i]), (case, z, i, ad, fd)
+            assert abs(ad[i] - fd[i]) <= component_rtol * abs(fd[i]), (case, z, i, ad, fd)
 
 
 def _log_gains(points):
@@ -132,10 +133,10 @@ def test_finger_gain_gradients_match_finite_differences_in_both_modes():
     _check_both_modes("finger", FINGER_ONSET, _log_gains([(6700.0, 20.0)])[0])
 
 
-def _check_both_modes(case, extra, z, **kw):
-    """Forward mode against central differences (step `FINGER_FD_STEP` in z), reverse
-    mode against forward, at z."""
-    _check_against_fd(case, [z], extra, h=FINGER_FD_STEP, **kw)
+def _check_both_modes(case, extra, z, h=FINGER_FD_STEP, component_rtol=GRAD_RTOL, **kw):
+    """Forward mode against central differences (step `h` in z), reverse mode against
+    forward, at z."""
+    _check_against_fd(case, [z], extra, h=h, component_rtol=component_rtol, **kw)
     _, forward = _tight_fns(case, extra, **kw)
     loss, _ = _loss(case, extra, **kw)
     reverse = jax.jit(jax.grad(lambda z: loss(z, "reverse")))
@@ -148,11 +149,7 @@ def _check_both_modes(case, extra, z, **kw):
 # stencil, agree within 1.5e-4 and do not move at rtol 1e-11, where forward mode comes
 # to 1.6e-4 of them; measured 2026-12-17): the AD error of the adaptive solve, which
 # shrinks with its tolerance. Hence rtol 1e-11 for the per-MTU checks. At rtol 1e-11
-# the six K_P agree within 3.6e-4 (2026-12-17), but the six R_D do not: d/d log R_D of
-# the EDC (2% of the gradient's largest component) is 5% off FD at rtol 1e-10 and 7.6%
-# at 1e-11, moving away as the tolerance tightens (FD steady), so the R_D are left out
-# until that is understood (a kink of max(0, .) in F_CF or F_SE near that MTU's onset
-# is the suspect).
+# the six K_P agree within 3.6e-4 (2026-12-17); the six R_D below.
 FINGER_TIGHTER = (
     *FINGER_ONSET,
     ("solver.rtol", 1e-11),
@@ -176,6 +173,35 @@ def test_finger_per_mtu_gain_gradients_match_finite_differences_in_both_modes():
     _, z = _loss("finger", FINGER_TIGHTER, **kw)
     assert z.shape == (6,)
     _check_both_modes("finger", FINGER_TIGHTER, z, **kw)
+
+
+# The six R_D need a smaller FD step than the K_P. Along log R_D of the EDC the loss
+# bends within ~1e-2: central differences at steps 4e-2, 2e-2, 1e-2, 5e-3, 2e-3 and 1e-3
+# give -7.66, -7.12, -6.72, -6.42, -6.24 and -6.28e-8 at rtol 1e-11, forward mode
+# -6.250e-8 (2026-12-23). The 7.6 % gap once seen at a step of 1e-2 is that truncation,
+# not AD. At a step of 2e-3 the six agree within 4.5e-4 of the largest component, and
+# within 2.0e-3 of themselves for the EDC (4.6 % of the largest) and the PI (20 %): as
+# far as either side resolves them (forward mode moves 2 % on the EDC between rtol 1e-10
+# and 1e-11, FD 0.6 % between steps 2e-3 and 1e-3). Hence 3e-3 for each component.
+FINGER_RD_FD_STEP = 2e-3
+FINGER_RD_COMPONENT_RTOL = 3e-3
+
+
+@pytest.mark.slow
+def test_finger_per_mtu_damping_gradients_match_finite_differences_in_both_modes():
+    """d tracking_mse_mm2 / d log R_D,i for each of the six MTUs at the shipped gains,
+    both modes (as above, at the step and per-component tolerance just stated)."""
+    kw = {"wrt": ("controller.rd",), "per_mtu_gains": True}
+    _, z = _loss("finger", FINGER_TIGHTER, **kw)
+    assert z.shape == (6,)
+    _check_both_modes(
+        "finger",
+        FINGER_TIGHTER,
+        z,
+        h=FINGER_RD_FD_STEP,
+        component_rtol=FINGER_RD_COMPONENT_RTOL,
+        **kw,
+    )
 
 
 @pytest.mark.slow
