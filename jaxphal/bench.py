@@ -29,7 +29,7 @@ Sections (``--only``):
 Timings are best-of-N wall clock on this machine. With ``--profile DIR`` each section
 also runs under XLA's profiler (a trace per section under DIR, for TensorBoard or
 Perfetto) and prints where its compiled programs spent their time, by kind of XLA op
-(`op_times`).
+(`op_times`; a trace keeps its first 1M events, a few seconds of small ops).
 """
 
 from __future__ import annotations
@@ -44,6 +44,7 @@ import json
 import re
 import sys
 import time
+import warnings
 from pathlib import Path
 
 import jax
@@ -631,6 +632,9 @@ def bench_finger(args) -> dict:
     return rows
 
 
+_TRACE_CAP = 1_000_000  # events a Perfetto trace of JAX's profiler keeps
+
+
 def op_times(trace_dir) -> dict[str, tuple[float, int]]:
     """{kind: (self time [s], count)} of what ran inside compiled programs in the newest
     trace under `trace_dir` (`jax.profiler.trace(trace_dir, create_perfetto_trace=True)`),
@@ -638,15 +642,19 @@ def op_times(trace_dir) -> dict[str, tuple[float, int]]:
     `triangular_solve`, `while`, `copy`, `ynn_fusion`: dots in YNNPACK, `loop_fusion`,
     ...); `runtime` is the rest: the executor's and PjRt's own time. A `while` counts its own
     overhead, not its body's ops. Profiling costs ~1 us per op: compare kinds within one
-    trace, not its times with an unprofiled run."""
+    trace, not its times with an unprofiled run. A trace keeps its first 1M events (a
+    warning says when it is full)."""
     paths = sorted(Path(trace_dir).glob("plugins/profile/*/perfetto_trace.json.gz"))
     if not paths:
         return {}
-    events = [
-        e
-        for e in json.load(gzip.open(paths[-1]))["traceEvents"]
-        if e.get("ph") == "X" and not e["name"].endswith("(wait for completion)")
-    ]
+    events = [e for e in json.load(gzip.open(paths[-1]))["traceEvents"] if e.get("ph") == "X"]
+    if len(events) >= _TRACE_CAP:
+        warnings.warn(
+            f"{paths[-1]}: the trace is cut at {_TRACE_CAP:,} events, so these are the first "
+            "ones' times: profile fewer runs",
+            stacklevel=2,
+        )
+    events = [e for e in events if not e["name"].endswith("(wait for completion)")]
     events.sort(key=lambda e: (e["pid"], e["tid"], e["ts"], -e["dur"]))
     times, counts = collections.Counter(), collections.Counter()
     stack, thread = [], None  # (event, inside a program, kind)
@@ -705,7 +713,10 @@ def main(args, sections=SECTIONS) -> int:
             report[name] = sections[name](args)
             continue
         trace_dir = Path(args.profile) / name
-        with jax.profiler.trace(str(trace_dir), create_perfetto_trace=True):
+        options = jax.profiler.ProfileOptions()
+        options.python_tracer_level = 0  # XLA's ops only: the trace keeps 1M events
+        trace = jax.profiler.trace(trace_dir, create_perfetto_trace=True, profiler_options=options)
+        with trace:
             report[name] = sections[name](args)
         report.setdefault("op_times", {})[name] = _print_op_times(name, trace_dir)
     if args.json:
