@@ -636,14 +636,15 @@ _TRACE_CAP = 1_000_000  # events a Perfetto trace of JAX's profiler keeps
 
 
 def op_times(trace_dir) -> dict[str, tuple[float, int]]:
-    """{kind: (self time [s], count)} of what ran inside compiled programs in the newest
-    trace under `trace_dir` (`jax.profiler.trace(trace_dir, create_perfetto_trace=True)`),
-    largest first. An XLA op's kind is its HLO instruction's name less its number (`lu`,
-    `triangular_solve`, `while`, `copy`, `ynn_fusion`: dots in YNNPACK, `loop_fusion`,
-    ...); `runtime` is the rest: the executor's and PjRt's own time. A `while` counts its own
-    overhead, not its body's ops. Profiling costs ~1 us per op: compare kinds within one
-    trace, not its times with an unprofiled run. A trace keeps its first 1M events (a
-    warning says when it is full)."""
+    """{kind: (self time [s], count)} of what ran inside compiled XLA:CPU programs in
+    the newest trace under `trace_dir` (`jax.profiler.trace(trace_dir,
+    create_perfetto_trace=True)`), largest first. An XLA op's kind is its HLO
+    instruction's name less its number (`lu`, `triangular_solve`, `while`, `copy`,
+    `ynn_fusion`: dots in YNNPACK, `loop_fusion`, ...); `runtime` is the rest: the
+    executor's and PjRt's own time. A `while` counts its own overhead, not its body's
+    ops. Profiling costs ~1 us per op: compare kinds within one trace, not its times
+    with an unprofiled run. A trace keeps its first 1M events (a warning says when it
+    is full)."""
     paths = sorted(Path(trace_dir).glob("plugins/profile/*/perfetto_trace.json.gz"))
     if not paths:
         return {}

@@ -4,6 +4,7 @@ import json
 import subprocess
 import sys
 
+import jax
 import numpy as np
 import pytest
 
@@ -222,13 +223,16 @@ def test_bench_bad_options_get_one_line_errors(capsys, argv, key):
     _one_line_error(err, key)
 
 
+@pytest.mark.skipif(
+    jax.default_backend() != "cpu",
+    reason="op_times reads XLA:CPU's op names (a GPU trace names its kernels otherwise)",
+)
 def test_bench_profile_reports_time_by_kind_of_xla_op(tmp_path, capsys):
     """`--profile`: each section under XLA's profiler, then its compiled programs' ops
     by kind, counted as they ran (a toy section: three solves of one LU and two
     triangular solves each)."""
     import argparse
 
-    import jax
     import jax.numpy as jnp
 
     from jaxphal import bench
