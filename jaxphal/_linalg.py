@@ -141,3 +141,64 @@ class LU(lx.LU):
         b = ravel_vector(vector, structures)
         x = lu_solve(factors, b, self.batching, 1 if transpose.value else 0)
         return unravel_solution(x, structures), lx.RESULTS.successful, {}
+
+
+def small_lu_factor(a):
+    """(lu, perm) of many small matrices a (..., k, k), as `lu_factor` gives for each
+    (a[perm] = L U, partial pivoting, the first of equal pivots), by Gaussian elimination
+    unrolled over the k columns in elementwise operations on the leading axes. For the
+    solver's k <= 6 systems (per MTU, per tendon-kink pattern), where a LAPACK call for
+    each system, and when vmapped for each member, costs more than its arithmetic."""
+    k = a.shape[-1]
+    cols = jnp.arange(k)
+    rows = [a[..., i, :] for i in range(k)]
+    perm = [jnp.full(a.shape[:-2], i) for i in range(k)]
+    for j in range(k):
+        for i in range(j + 1, k):  # row j ends up with the largest |a_ij|, i >= j
+            take = jnp.abs(rows[i][..., j]) > jnp.abs(rows[j][..., j])
+            rows[i], rows[j] = (
+                jnp.where(take[..., None], *p) for p in ((rows[j], rows[i]), (rows[i], rows[j]))
+            )
+            perm[i], perm[j] = jnp.where(take, perm[j], perm[i]), jnp.where(take, perm[i], perm[j])
+        for i in range(j + 1, k):  # eliminate below the pivot; keep the multiplier in L
+            m = rows[i][..., j] / rows[j][..., j]
+            rows[i] = jnp.where(
+                cols > j,
+                rows[i] - m[..., None] * rows[j],
+                jnp.where(cols == j, m[..., None], rows[i]),
+            )
+    return jnp.stack(rows, -2), jnp.stack(perm, -1)
+
+
+def small_lu_solve(factors, b):
+    """x with a x = b (..., k) from `small_lu_factor(a)`, by substitution unrolled in
+    elementwise operations."""
+    lu, perm = factors
+    k = lu.shape[-1]
+    x = [sum(jnp.where(perm[..., i] == p, b[..., p], 0.0) for p in range(k)) for i in range(k)]
+    for i in range(k):  # L has a unit diagonal
+        x[i] = x[i] - sum(lu[..., i, j] * x[j] for j in range(i))
+    for i in reversed(range(k)):
+        x[i] = (x[i] - sum(lu[..., i, j] * x[j] for j in range(i + 1, k))) / lu[..., i, i]
+    return jnp.stack(x, -1)
+
+
+@custom_vmap
+def _small_solve(a, b):
+    return lu_solve(lu_factor(a), b)
+
+
+@_small_solve.def_vmap
+def _small_solve_rule(axis_size, in_batched, a, b):
+    a, b = _broadcast(axis_size, in_batched, (a, b))
+    return small_lu_solve(small_lu_factor(a), b), True
+
+
+def small_solve(a, b):
+    """x with a x = b for a small square a (k <= ~6): LAPACK's LU for one system (the
+    fewest XLA ops), `small_lu_factor` when vmapped (where LAPACK runs member by member
+    and each call costs more than its arithmetic). Differentiable in both modes: the
+    derivatives come from `jax.lax.custom_linear_solve`, not through the solve."""
+    return jax.lax.custom_linear_solve(
+        lambda x: a @ x, b, lambda _, r: _small_solve(a, r), lambda _, r: _small_solve(a.T, r)
+    )

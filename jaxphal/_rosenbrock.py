@@ -27,7 +27,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._linalg import lu_factor, lu_solve
+from ._linalg import lu_factor, lu_solve, small_lu_factor, small_lu_solve, small_solve
 
 _GAMMA = 0.25  # Rodas4
 _GAMMA_ROS2 = 1.0 + 0.5**0.5
@@ -225,34 +225,48 @@ class Rodas4(dfx.AbstractAdaptiveSolver):
         return terms.vf(t0, y0, args)
 
 
-def _block_lower(diagonal, below, bounds, batching: str = "vmap"):
+def _block_lower(diagonal, below, bounds, batching: str = "vmap", groups: int = 0):
     """solve(r) = W^-1 r[:bounds[-1]] for a W block lower triangular at `bounds` (0 <
     b_1 < ... < b_m), given its diagonal blocks `diagonal(lo, hi)` = W[lo:hi, lo:hi] and
     `below(lo, hi)` = -W[lo:hi, :lo]: the blocks factorised one after the other (see
-    `_after`), then forward substitution."""
+    `_after`), then forward substitution. `groups` = g > 0 declares the last block g
+    independent k x k systems interleaved with stride g (component i of each of its k
+    leaves of g couples only to component i of the others): they are factorised and
+    solved together in elementwise operations (`small_lu_factor`)."""
     spans = list(zip((0, *bounds[:-1]), bounds))
-    factors = []
-    for lo, hi in spans:
+    factors, last = [], None  # last: a scalar of the latest LAPACK factorisation
+    for s, (lo, hi) in enumerate(spans):
         w = diagonal(lo, hi)
-        if factors:
-            w = _after(w, factors[-1][0][0, 0])
+        if groups and s == len(spans) - 1:
+            k = (hi - lo) // groups
+            at = np.arange(groups)
+            factors.append(small_lu_factor(w.reshape(k, groups, k, groups)[:, at, :, at]))
+            continue
+        if last is not None:
+            w = _after(w, last)
         factors.append(lu_factor(w, batching))
+        last = factors[-1][0][0, 0]
 
     def solve(r):
         if len(factors) > 1:
-            r = _after(r, factors[-1][0][0, 0])
+            r = _after(r, last)
         xs = []
-        for (lo, hi), lu in zip(spans, factors):
+        for s, ((lo, hi), lu) in enumerate(zip(spans, factors)):
             ri = r[lo:hi]
             if xs:  # - W[block, :lo] x[:lo], written out (no batched dot)
                 ri = ri + jnp.sum(below(lo, hi) * jnp.concatenate(xs), axis=1)
-            xs.append(lu_solve(lu, ri, batching))
+            if groups and s == len(spans) - 1:  # (k, g) -> g systems of k -> back
+                xs.append(small_lu_solve(lu, ri.reshape(-1, groups).T).T.ravel())
+            else:
+                xs.append(lu_solve(lu, ri, batching))
         return jnp.concatenate(xs)
 
     return solve
 
 
-def ros2(f, t0, y0, dt, n_sub: int, kinks=(), flag_iters: int = 2, jacobian=None, blocks=()):
+def ros2(
+    f, t0, y0, dt, n_sub: int, kinks=(), flag_iters: int = 2, jacobian=None, blocks=(), groups=0
+):
     """y(t0 + dt) from the 1-D state y0 by `n_sub` ROS2 substeps of f(t, y) = dy/dt.
 
     ROS2 is the two-stage L-stable Rosenbrock-W method of Verwer, Spee, Blom and
@@ -281,7 +295,11 @@ def ros2(f, t0, y0, dt, n_sub: int, kinks=(), flag_iters: int = 2, jacobian=None
     `jax.jacfwd` of f. `blocks` (static bounds, with kinks) declares A block lower
     triangular: y[:b_1] does not depend on the rest but through the kinks, and so on
     (the plant's bodies feel their MTUs only through the SE tensions). A is then
-    factorised block by block, as in Rodas4.
+    factorised block by block, as in Rodas4. `groups` = g > 0 declares the last block g
+    independent small systems interleaved with stride g (the MTUs, each coupled to no
+    other once its SE column is a kink), factorised and solved in elementwise operations
+    (`jaxphal._linalg.small_lu_factor`); the k x k flag systems are too when vmapped
+    (`jaxphal._linalg.small_solve`).
     """
     h = dt / n_sub
     gh = _GAMMA_ROS2 * h
@@ -297,14 +315,17 @@ def ros2(f, t0, y0, dt, n_sub: int, kinks=(), flag_iters: int = 2, jacobian=None
         jac = jac_at(y0.at[idx].set(jnp.maximum(y0[idx], 1e-300)))
         a = eye - gh * jac.at[:, idx].set(0.0)
         a_solve = _block_lower(
-            lambda lo, hi: a[lo:hi, lo:hi], lambda lo, hi: -a[lo:hi, :lo], (*blocks, y0.size)
+            lambda lo, hi: a[lo:hi, lo:hi],
+            lambda lo, hi: -a[lo:hi, :lo],
+            (*blocks, y0.size),
+            groups=groups,
         )
         z = jax.vmap(a_solve, 1, 1)(jac[:, idx])  # A^-1 C, (n, k)
         g = gh * z[idx]  # gamma h E^T A^-1 C, (k, k)
         eye_k = jnp.eye(idx.size, dtype=y0.dtype)
 
         def flagged(m, uq):  # k_q for taut flags m
-            return lu_solve(lu_factor(eye_k - g * m[None, :]), uq)
+            return small_solve(eye_k - g * m[None, :], uq)
 
         def stage(x, r):  # k with W k = r, the flags from q = x[kinks]
             # After z: vmapped, the two are batched LAPACK solves that XLA may run at

@@ -194,12 +194,18 @@ def _advance(y, field, t0, dt, n_sub, body, kinked=None):
     flat, unravel = ravel_pytree(y)
     kinks = () if kinked is None else _indices(y, kinked)
     # The bodies (first in the flat state) feel the MTUs only through the SE tensions,
-    # the kinks: A is block lower triangular.
+    # the kinks: A is block lower triangular. Without its kink columns each MTU's states
+    # couple only among themselves: the MTU block is one small system per MTU.
     blocks = () if kinked is None else (np.size(_indices(y, body)),)
+    groups = 0 if kinked is None else np.size(kinks)
     assert not blocks or np.array_equal(_indices(y, body), np.arange(blocks[0]))
+    assert not groups or (flat.size - blocks[0]) % groups == 0
     jacobian = jacobian_by_leaves(lambda x: ravel_pytree(field(t0, x))[0], y)
     flat_field = lambda t, z: ravel_pytree(field(t, unravel(z)))[0]  # noqa: E731
-    y = unravel(ros2(flat_field, t0, flat, dt, n_sub, kinks, jacobian=jacobian, blocks=blocks))
+    y = ros2(
+        flat_field, t0, flat, dt, n_sub, kinks, jacobian=jacobian, blocks=blocks, groups=groups
+    )
+    y = unravel(y)
     rot = body(y).rot
     fixed = 0.5 * rot @ (3.0 * jnp.eye(3) - jnp.swapaxes(rot, -1, -2) @ rot)
     return eqx.tree_at(lambda x: body(x).rot, y, fixed)

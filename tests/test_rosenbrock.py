@@ -139,6 +139,84 @@ def test_block_triangular_solve_matches_dense(batching, block_field):
     np.testing.assert_allclose(blocked, dense, rtol=1e-12, atol=1e-14)
 
 
+@pytest.mark.parametrize("k", [1, 2, 3, 4, 6])
+def test_small_lu_matches_lapack(k):
+    """The unrolled LU (`small_lu_factor`, elementwise over a batch) against SciPy's
+    LAPACK getrf on random matrices, some needing row swaps (a zero or tiny leading
+    entry): the same pivots and packed factors; and its solve against NumPy's."""
+    import scipy.linalg as sla
+
+    from jaxphal._linalg import small_lu_factor, small_lu_solve
+
+    rng = np.random.default_rng(k)
+    a = rng.normal(size=(200, k, k))
+    if k > 1:
+        a[:50, 0, 0] = 0.0
+        a[50:100, 0, 0] *= 1e-9
+    b = rng.normal(size=(200, k))
+    lu, perm = jax.jit(small_lu_factor)(a)
+    for i in range(a.shape[0]):
+        lu_ref, piv = sla.lu_factor(a[i])
+        rows = np.arange(k)
+        for j, p in enumerate(piv):
+            rows[[j, p]] = rows[[p, j]]
+        np.testing.assert_array_equal(perm[i], rows)
+        np.testing.assert_allclose(lu[i], lu_ref, rtol=1e-12, atol=1e-14 * np.abs(lu_ref).max())
+    x = jax.jit(small_lu_solve)((lu, perm), b)
+    np.testing.assert_allclose(x, np.linalg.solve(a, b[..., None])[..., 0], rtol=1e-9, atol=1e-12)
+
+
+def test_small_solve_and_its_derivatives_match_dense_solves():
+    """`small_solve` (LAPACK for one system, the unrolled LU when vmapped) solves as
+    `jnp.linalg.solve` does, and its derivatives in both modes, alone and vmapped, are
+    those of `jnp.linalg.solve`."""
+    from jaxphal._linalg import small_solve
+
+    rng = np.random.default_rng(0)
+    a = jnp.asarray(rng.normal(size=(6, 4, 4)) + 2.0 * np.eye(4))
+    b = jnp.asarray(rng.normal(size=(6, 4)))
+
+    def loss(solve):
+        return lambda a, b: (
+            jnp.sum(jnp.sin(jax.vmap(solve)(a, b))) + jnp.sum(solve(a[0], b[0]) ** 3)
+        )
+
+    ours, theirs = loss(small_solve), loss(jnp.linalg.solve)
+    np.testing.assert_allclose(
+        jax.vmap(small_solve)(a, b), jnp.linalg.solve(a, b[..., None])[..., 0], rtol=1e-12
+    )
+    for mode in (jax.grad, jax.jacfwd):
+        for arg in (0, 1):
+            np.testing.assert_allclose(
+                jax.jit(mode(ours, arg))(a, b), mode(theirs, arg)(a, b), rtol=1e-10, atol=1e-13
+            )
+
+
+def test_grouped_block_solves_as_dense():
+    """`_block_lower` with `groups`: a last block of g interleaved k x k systems (what
+    `ros2` declares for the MTUs) below a dense block solves W x = r as a dense solve,
+    vmapped over a batch."""
+    from jaxphal._rosenbrock import _block_lower
+
+    rng = np.random.default_rng(0)
+    n0, k, g, batch = 5, 3, 4, 8
+    n = n0 + k * g
+    w = np.zeros((batch, n, n))
+    w[:, :n0, :n0] = rng.normal(size=(batch, n0, n0)) + 3.0 * np.eye(n0)
+    w[:, n0:, :n0] = rng.normal(size=(batch, k * g, n0))
+    for i in range(g):  # MTU i: components n0 + i + g * (0, 1, 2)
+        at = n0 + i + g * np.arange(k)
+        w[:, at[:, None], at[None, :]] = rng.normal(size=(batch, k, k))
+    r = rng.normal(size=(batch, n))
+
+    def solve(w, r):
+        diagonal = lambda lo, hi: w[lo:hi, lo:hi]  # noqa: E731
+        return _block_lower(diagonal, lambda lo, hi: -w[lo:hi, :lo], (n0, n), groups=g)(r)
+
+    x = jax.jit(jax.vmap(solve))(w, r)
+    np.testing.assert_allclose(x, np.linalg.solve(w, r[..., None])[..., 0], rtol=1e-9, atol=1e-12)
+
+
 @pytest.mark.parametrize("blocks", [(0, 5), (5, 2), (2, 8)])
 def test_blocks_must_increase_within_the_state(blocks):
     with pytest.raises(ValueError, match="blocks"):
@@ -237,3 +315,10 @@ def test_plant_jacobian_by_leaves_matches_jacfwd(config):
     q_se = _indices(y0, lambda y: y.mtu.q_se)
     others = np.setdiff1d(np.arange(n_body, flat.size), q_se)
     assert np.any(dense[:n_body, q_se]) and not np.any(dense[:n_body, others])
+    # ... and with the SE columns out, each MTU's states couple to no other MTU's (the
+    # MTU block's `groups`: states ordered q_se, q_pe, p_dm, each by MTU).
+    mtu = dense[n_body:, n_body:].copy()
+    mtu[:, q_se - n_body] = 0.0
+    which = np.arange(mtu.shape[0]) % q_se.size
+    same = which[:, None] == which[None, :]
+    assert np.any(mtu[same & ~np.eye(same.shape[0], dtype=bool)]) and not np.any(mtu[~same])
