@@ -7,8 +7,10 @@ import os
 import pathlib
 import tempfile
 
+import diffrax as dfx
 import jax
 import numpy as np
+import optimistix as optx
 import pytest
 
 import jaxphal as jp
@@ -54,6 +56,50 @@ def referenced(case: str):
     from reference import load, simulate
 
     return simulate(load(config_path(case)), rtol=1e-9, atol=1e-11, method="LSODA")
+
+
+def integrator_errors(params, acts, methods, dt: float = 0.01):
+    """The envs' fixed-step ROS2 (`jaxphal.plant.advance`, one (n_sub, n_jac) per entry of
+    `methods`) against diffrax Kvaerno5 at rtol 1e-9 on the plant of the env params
+    `params`, from its start state with the activations `acts` (steps, n) held per
+    interval of `dt` [s]: the max tip error of each [mm], and how far the tip moved [mm]."""
+    from jaxphal import plant as phys
+
+    ph = params.physics
+    f_cf = jax.numpy.asarray(acts) * params.f_max
+    solver = dfx.Kvaerno5(root_finder=optx.Newton(1e-10, 1e-12))
+
+    def advance_ros2(y, f, n_sub, n_jac):
+        return phys.advance(y, f, ph, dt, n_sub, n_jac)
+
+    def advance_kvaerno(y, f):
+        sol = dfx.diffeqsolve(
+            dfx.ODETerm(lambda t, x, a: phys.rates(x, a, ph)),
+            solver,
+            0.0,
+            dt,
+            1e-4,
+            y,
+            args=f,
+            max_steps=4096,
+            stepsize_controller=dfx.PIDController(rtol=1e-9, atol=1e-12),
+        )
+        return jax.tree_util.tree_map(lambda x: x[-1], sol.ys)
+
+    @functools.partial(jax.jit, static_argnums=0)
+    def tips(advance):
+        def body(y, f):
+            y = advance(y, f)
+            return y, phys.readout(y, ph).tip
+
+        return jax.lax.scan(body, params.plant0, f_cf)[1]
+
+    ref = np.asarray(tips(advance_kvaerno))
+    errors = [
+        np.abs(np.asarray(tips(functools.partial(advance_ros2, n_sub=n, n_jac=j))) - ref).max()
+        for n, j in methods
+    ]
+    return [1e3 * e for e in errors], 1e3 * np.abs(ref - ref[0]).max()
 
 
 @pytest.fixture(params=CASES)

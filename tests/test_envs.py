@@ -7,18 +7,16 @@ from __future__ import annotations
 import logging
 import math
 
-import diffrax as dfx
 import equinox as eqx
 import gymnasium as gym
 import jax
 import jax.numpy as jnp
 import numpy as np
-import optimistix as optx
 import pytest
 from gymnasium.utils.env_checker import check_env
 
 import jaxphal as jp
-from conftest import config_path
+from conftest import config_path, integrator_errors
 from jaxphal import envs
 from jaxphal import plant as phys
 from jaxphal.envs import policies
@@ -447,9 +445,7 @@ def test_integrator_matches_adaptive_solve(track):
     second order: 4 substeps cut the error by more than 3x. (Open loop the free joint
     amplifies every difference, so the run is 0.5 s; the tip moves ~24 mm.)"""
     params = track.default_params
-    ph = params.physics
-    n = 50
-    t = np.arange(n) * 0.01
+    t = np.arange(50) * 0.01
     acts = 0.1 + 0.02 * np.stack(
         [
             np.sin(2 * np.pi * t / p + q)
@@ -457,47 +453,12 @@ def test_integrator_matches_adaptive_solve(track):
         ],
         axis=1,
     )
-    f_cf = jnp.asarray(acts) * params.f_max
-
-    def env_run(y, n_sub):
-        def body(y, f):
-            y = phys.advance(y, f, ph, 0.01, n_sub)
-            return y, phys.readout(y, ph).tip
-
-        return jax.lax.scan(body, y, f_cf)[1]
-
-    solver = dfx.Kvaerno5(root_finder=optx.Newton(1e-10, 1e-12))
-
-    def ref_run(y):
-        def body(y, f):
-            sol = dfx.diffeqsolve(
-                dfx.ODETerm(lambda t, x, a: phys.rates(x, a, ph)),
-                solver,
-                0.0,
-                0.01,
-                1e-4,
-                y,
-                args=f,
-                max_steps=4096,
-                stepsize_controller=dfx.PIDController(rtol=1e-9, atol=1e-12),
-            )
-            y = jax.tree_util.tree_map(lambda x: x[-1], sol.ys)
-            return y, phys.readout(y, ph).tip
-
-        return jax.lax.scan(body, y, f_cf)[1]
-
-    tip_ref = np.asarray(jax.jit(ref_run)(params.plant0))
-    err = {
-        k: np.abs(np.asarray(jax.jit(env_run, static_argnums=1)(params.plant0, k)) - tip_ref).max()
-        * 1e3
-        for k in (track.n_sub, 2 * track.n_sub)
-    }
-    moved = np.abs(tip_ref - tip_ref[0]).max() * 1e3
+    n, j = track.n_sub, track.n_jac
+    err, moved = integrator_errors(params, acts, ((n, j), (2 * n, j)))
     assert moved > 10.0  # a real motion (mm), not a hold
-    assert err[track.n_sub] < INTEGRATOR_TIP_TOL_MM, (
-        f"ROS2 vs Kvaerno5: {err} mm over {moved:.3g} mm"
-    )
-    assert err[2 * track.n_sub] < err[track.n_sub] / 3
+    coarse, fine = err
+    assert coarse < INTEGRATOR_TIP_TOL_MM, f"ROS2 vs Kvaerno5: {err} mm over {moved:.3g} mm"
+    assert fine < coarse / 3
 
 
 def test_rollout_compiles_once_per_kind_of_policy(track, caplog):

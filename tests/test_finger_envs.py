@@ -17,6 +17,7 @@ import pytest
 from gymnasium.utils.env_checker import check_env
 from scipy.spatial.transform import Rotation
 
+from conftest import integrator_errors
 from jaxphal import envs
 from jaxphal import plant as phys
 from jaxphal.envs import _finger_tasks as ft
@@ -31,6 +32,10 @@ FINGER = ("FingerPose", "FingerReach", "FingerTrack")
 # through the full grasp in 1.5 s: RMS joint-angle error over the free axes, mean over
 # the episode [deg]. Measured 0.083 (0.40 for half the grasp in 0.8 s; K_P = 1e3: 0.83).
 PD_POSTURE_DEG = 0.15
+# The finger's default integrator (10 ms, ten ROS2 substeps, a Jacobian each) against
+# Kvaerno5 at rtol 1e-9 on the same plant and held activations: tip error [mm] over a
+# 0.3 s open-loop run in which the tip moves 6.7 mm. Measured 0.063 mm.
+INTEGRATOR_TIP_TOL_MM = 0.1
 
 
 @pytest.fixture(scope="module")
@@ -165,6 +170,26 @@ def _grasp_params(env, **overrides):
         p,
         (f(1.0, 1.0), f(0.3, 0.3), f(1.5, 1.5), f(0.3, 0.3), f(1.5, 1.5)),
     )
+
+
+def test_integrator_matches_adaptive_solve(track):
+    """The finger's fixed-step ROS2 against diffrax Kvaerno5 at tight tolerances on the
+    same plant with the same activations held per interval (the pre-tension's a0 plus
+    small waves), and its second order: 20 substeps (and Jacobians) per interval cut
+    the error by more than 3x. (The held straight finger is unstable: over 0.3 s it
+    folds, its joints turning by up to ~60 deg.)"""
+    params = track.default_params
+    t = np.arange(30) * 0.01
+    waves = [(1.3, 0.0), (1.7, 1.0), (0.9, 2.0), (1.1, 3.0), (1.5, 4.0), (0.7, 5.0)]
+    acts = np.asarray(params.a0) + 0.02 * np.stack(
+        [np.sin(2 * np.pi * t / p + q) for p, q in waves], axis=1
+    )
+    n, j = track.n_sub, track.n_jac
+    err, moved = integrator_errors(params, acts, ((n, j), (2 * n, 2 * j)))
+    coarse, fine = err
+    assert moved > 5.0  # a real motion (mm), not a hold
+    assert coarse < INTEGRATOR_TIP_TOL_MM, f"ROS2 vs Kvaerno5: {err} mm over {moved:.3g} mm"
+    assert fine < coarse / 3
 
 
 @pytest.mark.slow
