@@ -87,11 +87,16 @@ def _refuse_fork() -> None:
         )
 
 
+# The functional env's static settings (each value compiles its own step), which the
+# adapters take among their keyword arguments; the rest go to `make_params`.
+STATIC = ("n_sub", "n_jac", "max_delay")
+
+
 def _make(task: str, params, overrides):
     _refuse_fork()
     if task not in ENVS:
         raise ValueError(f"task: expected one of {sorted(ENVS)}, got {task!r}")
-    env = ENVS[task]()
+    env = ENVS[task](**{k: overrides.pop(k) for k in STATIC if k in overrides})
     if params is None:
         params = env.make_params(**overrides) if overrides else env.default_params
     return env, params
@@ -210,8 +215,9 @@ class PhalangeGymEnv(_Adapter, gym.Env):
     """One functional env behind the Gymnasium API (`gymnasium.make("jaxphal/...-v0")`).
 
     Keyword arguments: `task` (a name of `ENVS`, e.g. "PhalangeTrack"), `render_mode`
-    (None | "rgb_array" | "human"), `params` (an `EnvParams`), or overrides of
-    `make_params` (e.g. `dt=0.005`, `horizon=8.0`).
+    (None | "rgb_array" | "human"), `params` (an `EnvParams`), the functional env's
+    static settings `n_sub`, `n_jac`, `max_delay` (e.g. `n_sub=8`, finer integration),
+    or overrides of `make_params` (e.g. `dt=0.005`, `horizon=8.0`).
     """
 
     metadata = {"render_modes": ["rgb_array", "human"], "render_fps": 25}

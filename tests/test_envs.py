@@ -293,6 +293,35 @@ def test_make_params_refuses_bad_values_in_one_line(overrides, message):
     assert str(e.value).startswith(message) and "\n" not in str(e.value), str(e.value)
 
 
+@pytest.mark.parametrize(
+    "settings, message",
+    [
+        ({"n_sub": 0}, "n_sub: must be an integer >= 1, got 0"),
+        ({"n_sub": 2.5}, "n_sub: must be an integer >= 1, got 2.5"),
+        ({"n_jac": True}, "n_jac: must be an integer >= 1, got True"),
+        ({"n_sub": 4, "n_jac": 3}, "n_jac: must divide n_sub = 4, got 3"),
+        ({"max_delay": -1}, "max_delay: must be an integer >= 0, got -1"),
+    ],
+)
+def test_static_settings_are_refused_in_one_line(settings, message):
+    """The functional env's static settings, given to it or through `gymnasium.make`
+    (which refuses them before anything compiles)."""
+    with pytest.raises(ValueError, match=f"^{message}$"):
+        envs.PhalangeTrack(**settings)
+    with pytest.raises(ValueError, match=f"^{message}$"):
+        gym.make("jaxphal/PhalangeTrack-v0", **settings)
+
+
+def test_gymnasium_keywords_split_into_static_settings_and_params():
+    """`gymnasium.make(id, n_sub=8, horizon=2.0)`: the substeps go to the functional env
+    (its own compiled step), the horizon to its params."""
+    from jaxphal.envs import _gym
+
+    env, params = _gym._make("PhalangeTrack", None, {"n_sub": 8, "n_jac": 2, "horizon": 2.0})
+    assert (env.n_sub, env.n_jac, env.max_delay) == (8, 2, 10)
+    assert float(params.horizon) == 2.0
+
+
 def test_functional_env_jit_vmap_one_trace(track):
     """Params (physics, dt, weights) are traced: a vmapped batch with per-env values
     and new values afterwards reuse one compilation; a batch runs in one lax.scan."""
