@@ -490,6 +490,23 @@ def test_integrator_matches_adaptive_solve(track):
     assert fine < coarse / 3
 
 
+@pytest.mark.slow  # CI time: two more envs compile (~40 s)
+def test_random_actions_converge_at_the_substeps_the_docs_advise():
+    """Under actions drawn uniformly every 10 ms the default 2 substeps are coarse
+    (docs/rl.md, Under random actions); `n_sub=8` gives the episodes of 32 substeps:
+    the same lengths but at most one, and returns within 1 (measured: 15 of 16, 0.29)."""
+    lengths, returns = [], []
+    for n in (8, 32):
+        env = envs.PhalangeTrack(n_sub=n)
+        r = policies.rollout(
+            env, policies.random_uniform(), env.default_params, jax.random.PRNGKey(1), 16
+        )
+        lengths.append(np.asarray(r["length"]))
+        returns.append(np.asarray(r["return"]))
+    assert np.sum(lengths[0] != lengths[1]) <= 1, lengths
+    assert np.abs(returns[0] - returns[1]).max() < 1.0
+
+
 def test_rollout_compiles_once_per_kind_of_policy(track, caplog):
     """A policy's arrays are traced: a rollout with other gains runs the compiled program
     (`jaxphal evaluate` scores every checkpoint with one compile)."""
