@@ -36,7 +36,9 @@ from jaxphal.cache import compiled
 from . import _tasks as tasks
 
 # Termination reasons, info["termination_reason"] (0: none).
-REASONS = ("none", "non_finite", "tendon_force", "tendon_slack", "tendon_length", "joint")
+REASONS = (
+    "none", "non_finite", "tendon_force", "tendon_slack", "tendon_length", "joint", "joint_range"
+)  # fmt: skip
 PREVIEW = (0.05, 0.1, 0.2)  # look-ahead of the desired tip in the observation [s]
 
 
@@ -70,7 +72,8 @@ class EnvParams(eqx.Module):
       w_effort: effort weight [error unit per unit of sum a_i^2]; error_cap: the most
       error a step is charged (the task's unit: mm of tip error, deg of posture
       error), and with the most effort what a terminated episode is charged per second
-      left (`termination_rate`); limits: divergence thresholds.
+      left (`termination_rate`); limits: divergence thresholds, and joint_range, the
+      joint displacements theta_k a real limb can take (the model has no joint limits).
 
     Variants (all traced; the defaults leave them off): obs_noise, the standard
     deviation of Gaussian noise on the observation's sensory blocks (in their O(1)
@@ -92,6 +95,7 @@ class EnvParams(eqx.Module):
     max_slack: Float[Array, ""]  # [m] SE slack beyond which the free end has flown off
     length_range: Float[Array, 2]  # tendon length / upright length must stay inside
     max_joint: Float[Array, ""]  # [m] joint gap (a base O11 from its parent's tip)
+    joint_range: Float[Array, "2 N 3"]  # [rad] lo, hi of each theta_k axis (+-inf: none)
     obs_noise: Float[Array, ""]  # std of the sensory blocks' noise [their O(1) units]
     delay: Int[Array, ""]  # [control steps] the sensory blocks lag the plant
     strength: Float[Array, " n"]  # factor on f_max per MTU (1: intact)
@@ -155,6 +159,7 @@ _DEFAULTS = dict(
     max_slack=0.005,
     length_range=(0.5, 1.6),
     max_joint=0.001,
+    joint_range=None,  # no limit
     obs_noise=0.0,
     delay=0,
     strength=1.0,
@@ -177,6 +182,11 @@ def _check_env_values(values: dict, max_delay: int) -> None:
     if any(isinstance(x, jax.core.Tracer) for x in jax.tree_util.tree_leaves(values)):
         return  # traced (under jit or vmap): check before tracing
     randomise = values.pop("randomise")
+    joint_range = values.pop("joint_range")
+    if joint_range is not None:
+        a = np.asarray(joint_range, dtype=float)
+        if a.ndim == 0 or len(a) != 2 or np.isnan(a).any() or not (a[0] < a[1]).all():
+            bad("joint_range", "(lo, hi) [rad], lo < hi per axis (+-inf: no limit)", joint_range)
     unknown = set(randomise) - set(_RANDOMISE)
     if unknown:
         bad("randomise", f"a dict of {', '.join(_RANDOMISE)}", sorted(unknown)[0])
@@ -203,6 +213,20 @@ def _check_env_values(values: dict, max_delay: int) -> None:
         bad("length_range", "(lo, hi) with 0 < lo < 1 < hi", values["length_range"])
     if float(values["horizon"]) < float(values["dt"]):
         bad("horizon", f">= dt = {values['dt']}", values["horizon"])
+
+
+def _joint_range(value, n_segment: int) -> Float[Array, "2 N 3"]:
+    """`joint_range` as (lo, hi) per joint axis [rad]: None is no limit; a (2,) pair,
+    (2, 3) per axis or (2, N, 3) per joint and axis."""
+    a = np.array([-np.inf, np.inf]) if value is None else np.asarray(value, dtype=float)
+    a = a.reshape((2,) + (1,) * (3 - a.ndim) + a.shape[1:])
+    try:
+        return jnp.asarray(np.broadcast_to(a, (2, n_segment, 3)), dtype=jnp.float64)
+    except ValueError:
+        raise ValueError(
+            f"make_params: joint_range: must be (lo, hi), each a scalar, (3,) or "
+            f"({n_segment}, 3), got shape {np.shape(value)}"
+        ) from None
 
 
 @functools.cache
@@ -330,6 +354,7 @@ class PhalangeEnv:
             values["randomise"] = {k: getattr(values["randomise"], k) for k in _RANDOMISE}
         _check_env_values(values, self.max_delay)
         ranges = values.pop("ranges")
+        joint_range = _joint_range(values.pop("joint_range"), physics.n_segment)
         randomise = Randomisation(
             **{k: f(v) for k, v in (_RANDOMISE | values.pop("randomise")).items()}
         )
@@ -343,6 +368,7 @@ class PhalangeEnv:
             ranges=ranges,
             randomise=randomise,
             delay=delay,
+            joint_range=joint_range,
             **{k: f(v) for k, v in values.items()},
         )
 
@@ -526,6 +552,7 @@ class PhalangeEnv:
                 jnp.any(safe.mtu.q_se < -params.max_slack),
                 jnp.any((ratio < params.length_range[0]) | (ratio > params.length_range[1])),
                 jnp.max(jnp.sqrt(jnp.sum(r.gap**2, axis=-1))) > params.max_joint,
+                jnp.any((r.theta < params.joint_range[0]) | (r.theta > params.joint_range[1])),
             ]
         )
         return jnp.where(jnp.any(tests), jnp.argmax(tests) + 1, 0).astype(jnp.int32)

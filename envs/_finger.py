@@ -45,6 +45,20 @@ from ._tasks import TIMING
 _DEG = 180.0 / math.pi
 
 
+def _physiological_range() -> np.ndarray:
+    """`EnvParams.joint_range` of the finger [rad]: the ranges of a human index finger on
+    the free axes, MCP abduction +-25 deg and flexion -30 to 90 deg, PIP flexion -10 to
+    110 deg, DIP -20 to 90 deg; none on the axes the joints' springs hold. The model
+    has no joint limits: under random activations the finger leaves these ranges within
+    10-50 ms and then spins through hundreds of degrees at ~1,000 deg/s, where neither
+    a real finger goes nor 1 ms substeps converge (docs/rl.md)."""
+    lo, hi = np.full((3, 3), -np.inf), np.full((3, 3), np.inf)
+    for (segment, axis), (a, b) in {(0, 0): (-25, 25), (0, 2): (-30, 90), (1, 2): (-10, 110),
+                                     (2, 2): (-20, 90)}.items():  # fmt: skip
+        lo[segment, axis], hi[segment, axis] = math.radians(a), math.radians(b)
+    return np.stack([lo, hi])
+
+
 @dataclasses.dataclass(frozen=True)
 class FingerEnv(PhalangeEnv):
     """Base class of the finger tasks (a posture goal; `FingerReach` a tip goal)."""
@@ -57,7 +71,9 @@ class FingerEnv(PhalangeEnv):
     # Posture error [deg]. Divergence at 100 N: a slack tendon's free end coasts and
     # snaps taut again, F ~ v sqrt(K_SE dm); under the PD CNS at 1 ms control such
     # snaps on the finger's near-slack tendons passed 10 N in well-tracked episodes.
-    defaults = dict(horizon=4.0, error_cap=90.0, max_force=100.0)
+    defaults = dict(
+        horizon=4.0, error_cap=90.0, max_force=100.0, joint_range=_physiological_range()
+    )
 
     @functools.cached_property
     def free(self) -> np.ndarray:

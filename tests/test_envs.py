@@ -285,6 +285,13 @@ def test_info_like_has_the_structure_of_a_steps_info(task):
         ({"randomise": {"mass": (1.2, 0.8)}}, "make_params: randomise.mass: must be (lo, hi)"),
         ({"randomise": {"masses": 1}}, "make_params: randomise: must be a dict of mass, kse,"),
         ({"randomise": {"attachment": -1e-3}}, "make_params: randomise.attachment: must be >="),
+        ({"joint_range": (0.5, -0.5)}, "make_params: joint_range: must be (lo, hi) [rad], lo <"),
+        ({"joint_range": (float("nan"), 1.0)}, "make_params: joint_range: must be (lo, hi)"),
+        (
+            {"joint_range": np.ones((2, 5, 3)) * [[[-1]], [[1]]]},
+            "make_params: joint_range: "
+            "must be (lo, hi), each a scalar, (3,) or (1, 3), got shape (2, 5, 3)",
+        ),
     ],
 )
 def test_make_params_refuses_bad_values_in_one_line(overrides, message):
@@ -400,8 +407,14 @@ def test_divergence_terminates_with_reason(track):
     # A phalange flopped over (tendon lengths far from the start lengths).
     flip = eqx.tree_at(lambda x: x.plant.real.rot, s, jnp.diag(jnp.array([1.0, -1.0, -1.0]))[None])
     assert envs.REASONS[int(divergence(flip, params))] == "tendon_length"
+    # A joint turned past its range (none by default on the phalange: the finger's).
+    bent = eqx.tree_at(lambda x: x.plant.real.theta, s, s.plant.real.theta.at[0, 2].set(0.3))
+    assert int(divergence(bent, params)) == 0
+    limited = track.make_params(joint_range=([-np.inf, -np.inf, -0.2], [np.inf, np.inf, 0.2]))
+    assert envs.REASONS[int(divergence(bent, limited))] == "joint_range"
     # The start state itself is sane.
     assert int(divergence(s, params)) == 0
+    assert int(divergence(s, limited)) == 0
 
 
 def test_start_state_is_settled(track):

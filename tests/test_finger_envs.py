@@ -192,6 +192,26 @@ def test_integrator_matches_adaptive_solve(track):
     assert fine < coarse / 3
 
 
+def test_random_actions_end_at_the_joint_range_at_any_substeps():
+    """Random activations throw the finger (which has no joint limits) out of a human
+    finger's joint range within a few steps, and the episode ends there, before the
+    motion gets too fast for 1 ms substeps: 40 substeps per 10 ms end every episode at
+    the same step with the same return. (Without the range the default terminated 94 %
+    of these episodes and 40 substeps 19 %: docs/rl.md.)"""
+    runs = []
+    for n in (10, 40):
+        env = envs.FingerPose(n_sub=n, n_jac=n)
+        runs.append(
+            policies.rollout(
+                env, policies.random_uniform(), env.default_params, jax.random.PRNGKey(1), 16
+            )
+        )
+    coarse, fine = runs
+    assert [envs.REASONS[i] for i in np.asarray(coarse["reason"])] == ["joint_range"] * 16
+    np.testing.assert_array_equal(np.asarray(coarse["length"]), np.asarray(fine["length"]))
+    assert np.abs(np.asarray(coarse["return"]) - np.asarray(fine["return"])).max() < 0.5
+
+
 @pytest.mark.slow
 def test_pd_cns_drives_the_finger_through_a_grasp():
     """The paper's virtual CNS on the chain (joint-driven virtual finger, one PD MTC per
