@@ -313,6 +313,10 @@ class PhalangeEnv:
     max_delay: int = 10
     config: str = "circumduction"  # physics (a shipped case): joint free about X0 and Z0
 
+    name = "PhalangeEnv"
+    defaults = {}  # the task's EnvParams defaults, where they differ from _DEFAULTS
+    kinds = ()  # the motion kinds `params_for` can pick (a class attribute)
+
     def __post_init__(self):
         for key, low in (("n_sub", 1), ("n_jac", 1), ("max_delay", 0)):
             value = getattr(self, key)
@@ -320,10 +324,6 @@ class PhalangeEnv:
                 raise ValueError(f"{key}: must be an integer >= {low}, got {value!r}")
         if self.n_sub % self.n_jac:
             raise ValueError(f"n_jac: must divide n_sub = {self.n_sub}, got {self.n_jac}")
-
-    name = "PhalangeEnv"
-    defaults = {}  # the task's EnvParams defaults, where they differ from _DEFAULTS
-    kinds = ()  # the motion kinds `params_for` can pick (a class attribute)
 
     # ------------------------------------------------------------------ params
     def default_ranges(self):
