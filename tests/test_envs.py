@@ -320,12 +320,14 @@ def test_static_settings_are_refused_in_one_line(settings, message):
 
 
 def test_gymnasium_keywords_split_into_static_settings_and_params():
-    """`gymnasium.make(id, n_sub=8, horizon=2.0)`: the substeps go to the functional env
-    (its own compiled step), the horizon to its params."""
+    """`gymnasium.make(id, n_jac=2, max_delay=3, horizon=2.0)`: the static settings go
+    to the functional env (its own compiled step), the horizon to its params. (The
+    default n_sub keeps the settled start from the session's cache.)"""
     from jaxphal.envs import _gym
 
-    env, params = _gym._make("PhalangeTrack", None, {"n_sub": 8, "n_jac": 2, "horizon": 2.0})
-    assert (env.n_sub, env.n_jac, env.max_delay) == (8, 2, 10)
+    overrides = {"n_jac": 2, "max_delay": 3, "horizon": 2.0}
+    env, params = _gym._make("PhalangeTrack", None, overrides)
+    assert (env.n_sub, env.n_jac, env.max_delay) == (2, 2, 3)
     assert float(params.horizon) == 2.0
 
 
