@@ -3,7 +3,7 @@
 Written apart from the JAX package and not importing it: it reads the TOML config
 itself, keeps its own flat state layout, and integrates with `scipy.integrate.solve_ivp`
 (Radau by default; the right-hand side is vectorised, so a finite-difference Jacobian
-costs one call: `Model.jac`, which `simulate` hands to Radau and BDF).
+costs one call: `Model.jac`, which `simulate` hands to Radau, BDF and LSODA).
 
 The model is the chain of MODEL §11 (N segments in a tree, tendons routed over several
 joints); the paper's single phalange (§1-§8) is its one-segment instance and gives the
@@ -631,8 +631,11 @@ class Model:
         return out
 
 
-def simulate(P: RefParams, rtol=1e-9, atol=1e-12, method="Radau"):
-    """Integrate from rest to t_end; returns a dict of named outputs on the save grid:
+def simulate(P: RefParams, rtol=1e-9, atol=1e-12, method="Radau", jac=True):
+    """Integrate from rest to t_end with SciPy's `method`, given `Model.jac` (one
+    vectorised rhs call per Jacobian) unless `jac` is false (for LSODA: it then differences
+    one column per rhs call, ~6x slower on the phalange); returns a dict of named outputs
+    on the save grid:
     t (T,); {real,virtual}_com, _angle, _segment_tip (T, N, 3); {real,virtual}_rot
     (T, N, 3, 3); {real,virtual}_tip (T, 3), the last segment's tip; desired_angle
     (T, N, 3) for the joint kinds; per MTU (T, n): q_se, q_pe, eps, f_se, f_pe, f_cf,
@@ -657,7 +660,7 @@ def simulate(P: RefParams, rtol=1e-9, atol=1e-12, method="Radau"):
             rtol=rtol,
             atol=atol,
             vectorized=True,
-            **({"jac": model.jac} if method in ("Radau", "BDF") else {}),
+            **({"jac": model.jac} if jac and method in ("Radau", "BDF", "LSODA") else {}),
         )
         if not sol.success:
             raise RuntimeError(sol.message)
