@@ -16,7 +16,8 @@ Sections (``--only``):
   next to a Python loop over `simulate` (each solver) and the SciPy
   reference, with peak memory;
 - ``lsoda`` (with the ``lsoda`` extra, numba and numbalsoda; skipped without): one warm
-  60 s flexion solve and a 256-member K_P sweep next to the test suite's reference
+  solve of the config (the 60 s flexion; ``--config finger``: the finger's 30 s grasp)
+  and a 256-member K_P sweep next to the test suite's reference
   right-hand side in numba under numbalsoda's LSODA (tests/reference_numba.py, source
   checkouts) in a serial loop, with each solve's COM error against a tight reference,
   and both again with jaxphal's tolerances loosened to numbalsoda's accuracy;
@@ -88,14 +89,17 @@ def reference_times(
     config_path, options, repeats: int, methods=("LSODA", "Radau")
 ) -> dict[str, float]:
     """Best-of-`repeats` wall time [s] of the SciPy reference (each of `methods`) at the
-    solver tolerances of `options`."""
+    solver tolerances of `options`: Radau and BDF with the reference's Jacobian, LSODA
+    differencing its own (one rhs call per column), as in the published ratios."""
     from ._config import case_path
 
     ref = _reference_module()
     params = ref.load(case_path(config_path))
     return {
         method: best_of(
-            lambda m=method: ref.simulate(params, rtol=options.rtol, atol=options.atol, method=m),
+            lambda m=method: ref.simulate(
+                params, rtol=options.rtol, atol=options.atol, method=m, jac=m != "LSODA"
+            ),
             repeats,
         )
         for method in methods
@@ -404,12 +408,13 @@ def bench_lsoda(args) -> dict:
     suite's reference right-hand side in numba (tests/reference_numba.py) under
     numbalsoda's LSODA (compiled; finite-difference Jacobian), at the config's
     tolerances. One warm solve each (timed in rounds), with its max real-COM error [mm]
-    against the SciPy reference at `LSODA_TIGHT`; a 256-member K_P sweep (`LSODA_KP`, one
-    device; jaxphal with the config's solver, Rodas4 by default) against numbalsoda in a
-    serial Python loop (every `LSODA_LOOP_EVERY`-th member, its rate taken as the whole
-    loop's), in sims/s. Both again with jaxphal at numbalsoda's accuracy: the config's
-    tolerances times the loosest `LSODA_LOOSER` factor whose COM error is at most
-    numbalsoda's (the issue's "same or better accuracy").
+    over the segments against the SciPy reference at `LSODA_TIGHT` (on a chain, where
+    that takes tens of minutes, against numbalsoda at its tolerances); a 256-member K_P
+    sweep (`LSODA_KP`, one device; jaxphal with the config's solver, Rodas4 by default)
+    against numbalsoda in a serial Python loop (every `LSODA_LOOP_EVERY`-th member, its
+    rate taken as the whole loop's), in sims/s. Both again with jaxphal at numbalsoda's
+    accuracy: the config's tolerances times the loosest `LSODA_LOOSER` factor whose COM
+    error is at most numbalsoda's (the issue's "same or better accuracy").
     Skipped, with a line saying why, without numba and numbalsoda (the `lsoda` extra)."""
     import numpy as np
 
@@ -427,26 +432,34 @@ def bench_lsoda(args) -> dict:
     opts = cfg.options
     solver = resolved(opts, differentiated=False).solver  # Rodas4 unless the config names one
     ours = f"jaxphal {solver} (simulate)"
-    P = ref.load(case_path(args.config))
     try:
-        p = nb.pack(P)
-    except ValueError as err:
+        P = ref.load(case_path(args.config))
+    except (ValueError, NotImplementedError) as err:
         raise ConfigError(f"bench lsoda: {args.config}: {err}") from None
-    tight = ref.simulate(P, **LSODA_TIGHT)
-    com = lambda y: 1e3 * float(np.max(np.abs(np.asarray(y) - tight["real_com"][:, 0])))  # [mm]
+    p = nb.pack(P)
+    saves = np.linspace(0.0, P.t_end, int(round(P.t_end / P.save_dt)) + 1)
+    rtol, atol = LSODA_TIGHT["rtol"], LSODA_TIGHT["atol"]
+    if P.N == 1:
+        tight_com = ref.simulate(P, **LSODA_TIGHT)["real_com"]
+        yardstick = f"the SciPy reference ({LSODA_TIGHT['method']}"
+        yardstick += f", rtol = {rtol:g}, atol = {atol:g})"
+    else:  # SciPy's Radau would take tens of minutes on a chain
+        tight_com = nb.simulate(p, rtol, atol, saves, mxstep=10**7)[0][:, nb.real_com(p)]
+        yardstick = f"numbalsoda at rtol = {rtol:g}, atol = {atol:g}"
+    com = lambda y: 1e3 * float(np.max(np.abs(np.asarray(y) - tight_com)))  # [mm], all segments
 
     traj = simulate(cfg)  # compiled (or loaded from the cache) here, not timed
-    Y, nfev = nb.simulate(p, opts.rtol, opts.atol, tight["t"])  # numba compiles here
+    Y, nfev = nb.simulate(p, opts.rtol, opts.atol, saves)  # numba compiles here
     lsoda = "numbalsoda LSODA (numba cfunc)"
     rows = {
-        ours: {"steps": int(traj.stats.num_steps), "com_error_mm": com(traj.real_com[:, 0])},
-        lsoda: {"rhs_calls": nfev, "com_error_mm": com(Y[:, nb.REAL_COM])},
+        ours: {"steps": int(traj.stats.num_steps), "com_error_mm": com(traj.real_com)},
+        lsoda: {"rhs_calls": nfev, "com_error_mm": com(Y[:, nb.real_com(p)])},
     }
     for factor in LSODA_LOOSER:  # each a compile (tolerances are static)
         tol = [f"solver.rtol={opts.rtol * factor!r}", f"solver.atol={opts.atol * factor!r}"]
         loose = load_config(args.config, ["sim.energy=false", *tol])
         traj = simulate(loose)
-        if com(traj.real_com[:, 0]) <= rows[lsoda]["com_error_mm"]:
+        if com(traj.real_com) <= rows[lsoda]["com_error_mm"]:
             break
     else:
         loose, factor = cfg, 1.0
@@ -454,7 +467,7 @@ def bench_lsoda(args) -> dict:
     matched = f"jaxphal {solver}, rtol x {factor:g}"
     rows[matched] = {
         "steps": int(traj.stats.num_steps),
-        "com_error_mm": com(traj.real_com[:, 0]),
+        "com_error_mm": com(traj.real_com),
         "rtol": loose.options.rtol,
         "atol": loose.options.atol,
     }
@@ -467,7 +480,7 @@ def bench_lsoda(args) -> dict:
     warm = best_of_each(
         {
             ours: lambda: simulate(cfg),
-            lsoda: lambda: nb.simulate(p, opts.rtol, opts.atol, tight["t"]),
+            lsoda: lambda: nb.simulate(p, opts.rtol, opts.atol, saves),
             matched: lambda: simulate(loose),
             states_only: lambda: states(loose.params),
         },
@@ -478,9 +491,8 @@ def bench_lsoda(args) -> dict:
     base = rows[lsoda]["warm_s"]
     print(
         f"\n== lsoda: {args.config}, t_end = {opts.t_end:g} s, rtol = {opts.rtol:g}, "
-        f"atol = {opts.atol:g}, {len(tight['t'])} saves, best of {args.repeats}; COM error "
-        f"vs the SciPy reference ({LSODA_TIGHT['method']}, rtol = {LSODA_TIGHT['rtol']:g}, "
-        f"atol = {LSODA_TIGHT['atol']:g}); " + ", ".join(f"{m} {v}" for m, v in extra.items())
+        f"atol = {opts.atol:g}, {len(saves)} saves, best of {args.repeats}; COM error "
+        f"vs {yardstick}; " + ", ".join(f"{m} {v}" for m, v in extra.items())
     )
     print(
         f"{'':38s} {'warm [s]':>10s} {'steps / calls':>14s} {'COM error [mm]':>15s} {'x lsoda':>8s}"
@@ -503,12 +515,12 @@ def bench_lsoda(args) -> dict:
     loop = kps[::LSODA_LOOP_EVERY]
     members = [p.copy() for _ in loop]
     for q, k in zip(members, loop):
-        q[nb.HEADER : nb.HEADER + P.n] = k
+        q[nb.kp_slots(q)] = k
     loop_label = f"numbalsoda loop ({len(loop)} of {len(kps)}: every {LSODA_LOOP_EVERY}th)"
     warm = best_of_each(
         {
             **{label: again for label, (_, again) in sweeps.items()},
-            loop_label: lambda: [nb.simulate(q, opts.rtol, opts.atol, tight["t"]) for q in members],
+            loop_label: lambda: [nb.simulate(q, opts.rtol, opts.atol, saves) for q in members],
         },
         max(2, args.repeats // 2),
     )
