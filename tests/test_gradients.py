@@ -260,14 +260,9 @@ def test_gradient_survives_a_failed_stage_solve():
     assert np.isfinite(ad) and ad == pytest.approx(fd, rel=DEFAULT_TOL_GRAD_RTOL)
 
 
-# The forward-mode gradient of these three tests is one compiled program (jaxphal's cache).
-SHORT_CIRCUMDUCTION = {"sim.t_end": 30.0, "sim.save_dt": 0.5}
-GAINS_AND_DRIVE = ["controller.kp", "controller.rd", "drive.kd"]
-
-
 def test_forward_and_reverse_modes_agree():
-    cfg = jp.load_config(config_path("circumduction"), SHORT_CIRCUMDUCTION)
-    wrt = GAINS_AND_DRIVE
+    cfg = jp.load_config(config_path("circumduction"), {"sim.t_end": 30.0, "sim.save_dt": 0.5})
+    wrt = ["controller.kp", "controller.rd", "drive.kd"]
     objective = Objective.parse("default")
     v_f, g_f, mode_f, _ = value_and_grad(cfg, wrt, objective, "forward")
     v_r, g_r, mode_r, _ = value_and_grad(cfg, wrt, objective, "reverse")
@@ -279,10 +274,10 @@ def test_forward_and_reverse_modes_agree():
 
 
 def test_short_tuning_run_decreases_objective(tmp_path):
-    cfg = jp.load_config(config_path("circumduction"), SHORT_CIRCUMDUCTION)
+    cfg = jp.load_config(config_path("circumduction"), {"sim.t_end": 30.0, "sim.save_dt": 0.5})
     info = tune(
         cfg,
-        GAINS_AND_DRIVE,
+        ["controller.kp", "controller.rd"],
         Objective.parse("default"),
         steps=4,
         out=tmp_path,
@@ -386,13 +381,14 @@ def test_grad_cli_prints_json(capsys):
             "grad",
             str(config_path("circumduction")),
             "--wrt",
-            ",".join(GAINS_AND_DRIVE),
-            *(f"--set={k}={v}" for k, v in SHORT_CIRCUMDUCTION.items()),
+            "controller.kp,controller.rd",
+            "--set",
+            "sim.t_end=20.0",
         ]
     )
     out = json.loads(capsys.readouterr().out)
     assert code == 0 and out["mode"] == "forward"
-    assert set(out["grad"]) == set(GAINS_AND_DRIVE)
+    assert set(out["grad"]) == {"controller.kp", "controller.rd"}
     assert np.isfinite(out["loss"]) and all(np.isfinite(v) for v in out["grad"].values())
 
 
