@@ -383,6 +383,7 @@ def bench_sweep(args) -> dict:
 
 
 LSODA_KP = (2e3, 2e4, 256)  # bench lsoda's sweep: K_P [N/m], log spaced
+LSODA_KP_CHAIN_MAX = 1e4  # its top on a chain: the finger runs out of steps at K_P = 2e4
 LSODA_LOOP_EVERY = 4  # numbalsoda's serial loop times every 4th member, scaled to all
 LSODA_TIGHT = {"rtol": 1e-10, "atol": 1e-13, "method": "Radau"}  # the COM errors' yardstick
 # Factors on the config's rtol and atol tried, loosest first, for jaxphal at numbalsoda's
@@ -505,7 +506,8 @@ def bench_lsoda(args) -> dict:
             f"{r['ratio_vs_lsoda']:7.2f}x"
         )
 
-    kps = np.geomspace(*LSODA_KP)
+    low, high, count = LSODA_KP
+    kps = np.geomspace(low, high if P.N == 1 else LSODA_KP_CHAIN_MAX, count)
     devices = tuple(jax.devices())[:1]
     bump = itertools.count(1)
     sweeps = {  # label: (first sweep, warm sweep)
