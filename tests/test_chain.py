@@ -369,6 +369,7 @@ def test_chain_settles_to_the_static_equilibrium_of_its_joint_springs(n):
     assert np.abs(np.asarray(traj.real_angle[-1, :, :2])).max() < 1e-6
 
 
+@pytest.mark.slow  # CI time (~50-80 s, two compiles)
 def test_one_segment_as_a_list_is_the_paper_phalange():
     """The paper's flexion given as a one-segment chain (lists, explicit parent and
     segments) is the same model: the same trajectory to rounding."""

@@ -30,6 +30,9 @@ def _with_kp(cfg, kp):
 # and traced).
 
 
+# CI time (~60 s, two compiles); in CI the sweep's vmapped solve is checked against
+# single solves (test_sweep.py::test_rows_equal_single_solves).
+@pytest.mark.slow
 def test_vmap_over_gains_matches_individual_runs(short):
     kps = jnp.array([3e3, 6.7e3, 2e4])
     batched = jax.vmap(lambda kp: jp.simulate(_with_kp(short, kp), throw=False).f_se)(kps)
