@@ -114,8 +114,10 @@ def y0(p) -> np.ndarray:
     for k in range(N):
         s = HEADER + SEG * k
         par = int(p[s + PARENT])
-        parent_tip = [0.0, p[HEADER + SEG * par + LEN], 0.0]
-        bases[k] = p[BASE : BASE + 3] if par < 0 else bases[par] + parent_tip
+        if par < 0:
+            bases[k] = p[BASE : BASE + 3]
+        else:  # the parent's tip
+            bases[k] = bases[par] + [0.0, p[HEADER + SEG * par + LEN], 0.0]
         for off in (0, BODY * N):
             o = off + BODY * k
             y[o + 6 : o + 15] = np.eye(3).ravel()
