@@ -369,7 +369,7 @@ def test_gain_range_solvable(case):
     assert table["steps"].max() <= 1.1 * paper, (table["steps"].max(), paper)
 
 
-@pytest.mark.slow  # ~2 min: the reference to t = 12 s
+@pytest.mark.slow  # ~30 s: the reference to t = 12 s
 def test_circumduction_rattle_at_stiff_gains_is_the_models():
     """Why part of circumduction's gain range costs 100x the paper's gains: with K_P = 1e3
     N/m and R_D = 1 N s/m the MTCs, the only stiffness and damping of the joint's free
