@@ -260,9 +260,15 @@ def test_gradient_survives_a_failed_stage_solve():
     assert np.isfinite(ad) and ad == pytest.approx(fd, rel=DEFAULT_TOL_GRAD_RTOL)
 
 
+# Shared by the two tests below, so the CLI's forward-mode gradient is the one already
+# compiled (through the session's cache; `jaxphal grad`'s default loss differs).
+MODES_CASE = ("circumduction", {"sim.t_end": 30.0, "sim.save_dt": 0.5})
+MODES_WRT = ["controller.kp", "controller.rd", "drive.kd"]
+
+
 def test_forward_and_reverse_modes_agree():
-    cfg = jp.load_config(config_path("circumduction"), {"sim.t_end": 30.0, "sim.save_dt": 0.5})
-    wrt = ["controller.kp", "controller.rd", "drive.kd"]
+    cfg = jp.load_config(config_path(MODES_CASE[0]), MODES_CASE[1])
+    wrt = MODES_WRT
     objective = Objective.parse("default")
     v_f, g_f, mode_f, _ = value_and_grad(cfg, wrt, objective, "forward")
     v_r, g_r, mode_r, _ = value_and_grad(cfg, wrt, objective, "reverse")
@@ -375,21 +381,18 @@ def test_trajectory_tuning_writes_a_parseable_history(tmp_path):
     assert all(abs(float(rows[2][c])) > 0.0 for c in cols)  # one Adam step moved each
 
 
-def test_grad_cli_prints_json(capsys):
-    code = main(
-        [
-            "grad",
-            str(config_path("circumduction")),
-            "--wrt",
-            "controller.kp,controller.rd",
-            "--set",
-            "sim.t_end=20.0",
-        ]
-    )
+def test_grad_cli_prints_the_librarys_gradient(capsys):
+    case, overrides = MODES_CASE
+    cfg = jp.load_config(config_path(case), overrides)
+    value, grads, _, _ = value_and_grad(cfg, MODES_WRT, Objective.parse("default"), "auto")
+    sets = [a for k, v in overrides.items() for a in ("--set", f"{k}={v!r}")]
+    code = main(["grad", case, "--wrt", ",".join(MODES_WRT), "--loss", "default", *sets])
     out = json.loads(capsys.readouterr().out)
-    assert code == 0 and out["mode"] == "forward"
-    assert set(out["grad"]) == {"controller.kp", "controller.rd"}
-    assert np.isfinite(out["loss"]) and all(np.isfinite(v) for v in out["grad"].values())
+    assert code == 0 and out["mode"] == "forward"  # auto: forward for 3 numbers
+    np.testing.assert_allclose(out["loss"], float(value), rtol=1e-12)
+    assert set(out["grad"]) == set(MODES_WRT)
+    for k in MODES_WRT:
+        np.testing.assert_allclose(out["grad"][k], float(grads[k]), rtol=1e-12)
 
 
 @pytest.mark.slow
