@@ -23,6 +23,7 @@ from ._env import (
     PhalangeReach,
     PhalangeTrack,
     Randomisation,
+    hold,
     plant_physics,
     settle,
 )
@@ -53,6 +54,7 @@ __all__ = [
     "PhalangeVectorEnv",
     "Randomisation",
     "Task",
+    "hold",
     "plant_physics",
     "reset_key",
     "settle",

@@ -925,7 +925,8 @@ def build_parser() -> argparse.ArgumentParser:
         "cache",
         help="show or clear the cache of compiled solves",
         description="The cache directory ($JAXPHAL_CACHE_DIR, default "
-        "~/.cache/jaxphal; JAXPHAL_CACHE_DIR=off disables it) and its size.",
+        "$XDG_CACHE_HOME/jaxphal or ~/.cache/jaxphal; JAXPHAL_CACHE_DIR=off disables it) "
+        "and its size.",
     )
     p.add_argument("--clear", action="store_true", help="delete every cached program")
     p.set_defaults(func=cmd_cache)
