@@ -172,47 +172,71 @@ _POSITIVE = (
 _RANDOMISE = dict(mass=(1.0, 1.0), kse=(1.0, 1.0), attachment=0.0)
 
 
-def _check_env_values(values: dict, max_delay: int) -> None:
+def _bad(key, rule, value):
+    raise ValueError(f"make_params: {key}: must be {rule}, got {value!r}")
+
+
+def _check_ranges(ranges) -> None:
+    """One-line ValueErrors naming the field of a task's ranges (`default_ranges`):
+    finite, each (lo, hi) with lo <= hi, durations that a path divides by > 0."""
+    fields = {f.name: np.asarray(getattr(ranges, f.name)) for f in dataclasses.fields(ranges)}
+    for key, a in fields.items():
+        if not np.isfinite(a).all():
+            _bad(f"ranges.{key}", "finite", a.tolist())
+        if a.shape == (2,) and not a[0] <= a[1]:
+            _bad(f"ranges.{key}", "(lo, hi) with lo <= hi", a.tolist())
+    probs = fields.get("kind_probs")
+    if probs is not None and ((probs < 0).any() or not probs.sum() > 0):
+        _bad("ranges.kind_probs", ">= 0 with a positive sum", probs.tolist())
+    if "low" in fields and not (fields["low"] <= fields["high"]).all():
+        _bad("ranges.low", "<= ranges.high entry by entry", fields["low"].tolist())
+    for key, positive in (("rise", True), ("fall", True), ("t_start", False), ("dwell", False)):
+        a = fields.get(key)
+        if a is not None and not (a[0] > 0 if positive else a[0] >= 0):
+            rule = f"(lo, hi) with lo {'>' if positive else '>='} 0 [s]"
+            _bad(f"ranges.{key}", rule, a.tolist())
+
+
+def _check_env_values(values: dict, max_delay: int, n_mtu: int) -> None:
     """One-line ValueErrors naming the EnvParams field, as the config's checks do."""
-
-    def bad(key, rule, value):
-        raise ValueError(f"make_params: {key}: must be {rule}, got {value!r}")
-
-    values = {k: v for k, v in values.items() if k != "ranges"}
     if any(isinstance(x, jax.core.Tracer) for x in jax.tree_util.tree_leaves(values)):
         return  # traced (under jit or vmap): check before tracing
+    values = dict(values)
+    _check_ranges(values.pop("ranges"))
+    if np.shape(values["strength"]) not in ((), (n_mtu,)):
+        _bad("strength", f"one factor or one per MTU ({n_mtu})", values["strength"])
     randomise = values.pop("randomise")
     joint_range = values.pop("joint_range")
     if joint_range is not None:
         a = np.asarray(joint_range, dtype=float)
         if a.ndim == 0 or len(a) != 2 or np.isnan(a).any() or not (a[0] < a[1]).all():
-            bad("joint_range", "(lo, hi) [rad], lo < hi per axis (+-inf: no limit)", joint_range)
+            _bad("joint_range", "(lo, hi) [rad], lo < hi per axis (+-inf: no limit)", joint_range)
     unknown = set(randomise) - set(_RANDOMISE)
     if unknown:
-        bad("randomise", f"a dict of {', '.join(_RANDOMISE)}", sorted(unknown)[0])
+        _bad("randomise", f"a dict of {', '.join(_RANDOMISE)}", sorted(unknown)[0])
     for key, value in {**values, **{f"randomise.{k}": v for k, v in randomise.items()}}.items():
         a = np.asarray(value, dtype=float)
         if not np.isfinite(a).all():
-            bad(key, "finite", value)
+            _bad(key, "finite", value)
         if key in _POSITIVE and not (a > 0).all():
-            bad(key, "> 0", value)
+            _bad(key, "> 0", value)
     for key in ("w_effort", "obs_noise"):
         if float(values[key]) < 0:
-            bad(key, ">= 0", values[key])
+            _bad(key, ">= 0", values[key])
     delay = values["delay"]
     if not (float(delay).is_integer() and 0 <= delay <= max_delay):
-        bad("delay", f"a whole number of control steps in [0, max_delay = {max_delay}]", delay)
+        _bad("delay", f"a whole number of control steps in [0, max_delay = {max_delay}]", delay)
     for key in ("mass", "kse"):
         lo, hi = (float(x) for x in np.broadcast_to(randomise.get(key, (1.0, 1.0)), 2))
         if not 0 < lo <= hi:
-            bad(f"randomise.{key}", "(lo, hi) with 0 < lo <= hi", randomise[key])
+            _bad(f"randomise.{key}", "(lo, hi) with 0 < lo <= hi", randomise[key])
     if float(randomise.get("attachment", 0.0)) < 0:
-        bad("randomise.attachment", ">= 0 [m]", randomise["attachment"])
-    lo, hi = map(float, values["length_range"])
-    if not 0 < lo < 1 < hi:
-        bad("length_range", "(lo, hi) with 0 < lo < 1 < hi", values["length_range"])
+        _bad("randomise.attachment", ">= 0 [m]", randomise["attachment"])
+    lengths = np.asarray(values["length_range"], dtype=float)
+    if lengths.shape != (2,) or not 0 < lengths[0] < 1 < lengths[1]:
+        _bad("length_range", "(lo, hi) with 0 < lo < 1 < hi", values["length_range"])
     if float(values["horizon"]) < float(values["dt"]):
-        bad("horizon", f">= dt = {values['dt']}", values["horizon"])
+        _bad("horizon", f">= dt = {values['dt']}", values["horizon"])
 
 
 def _joint_range(value, n_segment: int) -> Float[Array, "2 N 3"]:
@@ -352,7 +376,7 @@ class PhalangeEnv:
         values.update(overrides)
         if isinstance(values["randomise"], Randomisation):
             values["randomise"] = {k: getattr(values["randomise"], k) for k in _RANDOMISE}
-        _check_env_values(values, self.max_delay)
+        _check_env_values(values, self.max_delay, physics.n_mtu)
         ranges = values.pop("ranges")
         joint_range = _joint_range(values.pop("joint_range"), physics.n_segment)
         randomise = Randomisation(

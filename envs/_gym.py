@@ -99,7 +99,20 @@ def _make(task: str, params, overrides):
     env = ENVS[task](**{k: overrides.pop(k) for k in STATIC if k in overrides})
     if params is None:
         params = env.make_params(**overrides) if overrides else env.default_params
+    elif overrides:
+        raise TypeError(f"{sorted(overrides)[0]}: give it to env.make_params, not beside params=")
     return env, params
+
+
+def _check_params(env, params) -> None:
+    """A ValueError unless `params` suits `env` beyond its layout: a delay above the
+    env's `max_delay` would be clamped by the traced lookup, not refused."""
+    delay = params.delay
+    if not isinstance(delay, jax.core.Tracer) and float(np.max(delay)) > env.max_delay:
+        raise ValueError(
+            f"params: delay = {float(np.max(delay)):g} control steps > the env's "
+            f"max_delay = {env.max_delay}"
+        )
 
 
 def _compiled(name: str, fn, args, env, layout, num_envs: int = 0):
@@ -200,6 +213,7 @@ class _Adapter:
 
     @params.setter
     def params(self, value):
+        _check_params(self.env, value)
         if hasattr(self, "_packing"):
             self._packing.params = self._packing.flat_params(value)
         self._params = value

@@ -505,6 +505,17 @@ def cmd_train(args) -> int:
     for key, value in PPO_OPTIONS.items():
         if getattr(args, key) is None:
             setattr(args, key, value)
+    batch, minibatches = args.num_envs * args.rollout, ppo.PPOConfig.minibatches
+    if args.steps < batch:
+        raise CLIError(
+            f"--steps: must be >= --num-envs x --rollout = {batch} (one iteration), "
+            f"got {args.steps}"
+        )
+    if batch % minibatches:
+        raise CLIError(
+            f"--num-envs x --rollout: must be divisible by {minibatches}, "
+            f"got {args.num_envs} x {args.rollout}"
+        )
     cfg = ppo.PPOConfig(
         env=args.env,
         total_steps=args.steps,
@@ -514,11 +525,6 @@ def cmd_train(args) -> int:
         hidden=args.hidden,
         seed=args.seed,
     )
-    if cfg.num_envs * cfg.rollout % cfg.minibatches:
-        raise CLIError(
-            f"--num-envs x --rollout: must be divisible by {cfg.minibatches}, "
-            f"got {cfg.num_envs} x {cfg.rollout}"
-        )
     if args.eval_episodes < 0:
         raise CLIError(f"--eval-episodes: must be >= 0, got {args.eval_episodes}")
     try:
@@ -588,9 +594,10 @@ def cmd_evaluate(args) -> int:
                 policy, algo = _agent.as_policy(model), "ppo"
                 run = path.with_name("checkpoint.json")  # the whole run (best.json: to its best)
                 run = json.loads(run.read_text()) if run.is_file() else meta
+            env_name = meta["sb3" if sb3 else "ppo"]["env"]
+            trained = {k: run["history"][-1][k] for k in ("wall_s", "env_steps")}
         except Exception as e:  # noqa: BLE001  (a corrupt or foreign file, SB3 missing)
             raise CLIError(f"--checkpoint: {path}: cannot load ({type(e).__name__}: {e})") from None
-        env_name = meta["sb3" if sb3 else "ppo"]["env"]
         first = first or (path, env_name)
         if env_name != first[1]:
             raise CLIError(
@@ -601,8 +608,10 @@ def cmd_evaluate(args) -> int:
         if not sb3:
             metas.append(meta)
         cost = training.setdefault(algo, {"wall_s": [], "env_steps": []})
-        cost["wall_s"].append(run["history"][-1]["wall_s"])
-        cost["env_steps"].append(run["history"][-1]["env_steps"])
+        cost["wall_s"].append(trained["wall_s"])
+        cost["env_steps"].append(trained["env_steps"])
+    if first and args.env and args.env != first[1]:
+        raise CLIError(f"--env: the checkpoints were trained on {first[1]}, got {args.env!r}")
     name = args.env or (first[1] if first else None)
     if name is None:
         raise CLIError("--env: required without --checkpoint")
@@ -654,6 +663,17 @@ def _positive(kind):
         return value
 
     return parse
+
+
+def _seed(text):
+    """argparse type: a random seed, a whole number in [0, 2**32)."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected int, got {text!r}") from None
+    if not 0 <= value < 2**32:
+        raise argparse.ArgumentTypeError(f"must be in [0, 2**32), got {text}")
+    return value
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -892,7 +912,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--rollout", type=_positive(int), help="steps per env per iteration (32)")
     p.add_argument("--lr", type=_positive(float), help="default 3e-4")
     p.add_argument("--hidden", type=_positive(int), help="default 128")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=_seed, default=0)
     p.add_argument("--checkpoint-every", type=_positive(int), metavar="ITERS", help="default 50")
     p.add_argument("--eval-episodes", type=int, help="default 16; 0: skip the final evaluation")
     p.add_argument("--resume", action="store_true", help="continue from DIR/checkpoint.eqx")
@@ -916,7 +936,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--env", help="env (default: the checkpoint's)")
     p.add_argument("--episodes", type=int, default=16)
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=_seed, default=0)
     p.add_argument("--json", metavar="FILE", help="write the table here")
     p.add_argument("--curve", metavar="PNG", help="write the learning curve with the baselines")
     p.set_defaults(func=cmd_evaluate)

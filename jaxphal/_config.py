@@ -880,6 +880,10 @@ def _parse(params: Params, name: str):
     if not m:
         raise ConfigError(f"{name}: expected section.key, section.key[i] or section.key[i,j,...]")
     get = _getter(m["path"])
+    spec = _spec(m["path"])
+    kind = params.path.kind
+    if spec.kind != "choice" and spec.choices and kind not in spec.choices:
+        raise ConfigError(f"{name}: not used by trajectory.kind = {kind!r}")
     idx = tuple(int(i) for i in m["idx"].split(",")) if m["idx"] else ()
     if idx:
         shape = get(params).shape
@@ -937,7 +941,7 @@ def check_values(config: Config, name: str, values) -> None:
     m = _INDEXED.match(name)
     section, key = m["path"].split(".")
     raw = to_dict(config)
-    if key not in raw[section]:  # a trajectory value that this kind does not use
+    if key not in raw[section]:  # a leaf the TOML layout leaves out at its default
         return
     idx = tuple(int(i) for i in m["idx"].split(",")) if m["idx"] else ()
     for v in values:

@@ -23,7 +23,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import _metrics, cache
-from ._config import SCHEMA, ConfigError, get_param, set_param
+from ._config import SCHEMA, ConfigError, _spec, get_param, set_param
 from ._params import Config, Options, Params
 from ._solve import Trajectory, solve
 
@@ -74,9 +74,12 @@ class Objective:
                     f"{', '.join(_metrics.LOSSES)}"
                 )
             try:
-                weights.append((name, float(w) if w else 1.0))
+                weight = float(w) if w else 1.0
             except ValueError:
                 raise ConfigError(f"--loss: weight of {name} must be a number, got {w!r}") from None
+            if not (math.isfinite(weight) and weight > 0):
+                raise ConfigError(f"--loss: weight of {name} must be > 0 and finite, got {w!r}")
+            weights.append((name, weight))
         return cls(tuple(weights), normalise=len(weights) > 1)
 
     def terms(self, traj: Trajectory) -> dict:
@@ -117,8 +120,7 @@ class ParamSpace:
         shapes, log, scales = [], [], []
         for path in paths:
             value = np.asarray(get_param(params, path))
-            section, key = path.split(".")
-            positive = SCHEMA[section][key].check in (">0", ">=0") and (value > 0).all()
+            positive = _spec(path).check in (">0", ">=0") and (value > 0).all()
             shapes.append(value.shape)
             log.append(bool(positive) and not raw)
             mag = float(np.abs(value).max()) if value.size else 0.0

@@ -316,6 +316,30 @@ def test_rerun_leaves_no_stale_files(tmp_path):
         (["train", "--out", "x", "--eval-episodes", "-1"], "--eval-episodes: must be >= 0"),
         (["evaluate", "--env", "PhalangeTrack", "--curve", "c.png"], "--curve: needs --checkpoint"),
         (["simulate", FLEX, "--bogus"], "unrecognized arguments: --bogus"),
+        (["train", "--out", "x", "--seed", "-1"], "--seed: must be in [0, 2**32), got -1"),
+        (["evaluate", "--env", "PhalangeTrack", "--seed", "4294967296"], "--seed: must be in"),
+        (["train", "--out", "x", "--steps", "100"], "--steps: must be >= --num-envs x --rollout"),
+        (["grad", FLEX, "--wrt", "trajectory.rpm"], "trajectory.rpm: not used by trajectory.kind"),
+        (["grad", FLEX, "--wrt", "drive.kr"], "drive.kr: not used by trajectory.kind = 'flexion'"),
+        (
+            ["grad", FLEX, "--wrt", "controller.kp", "--loss", "tracking_mse_mm2=nan"],
+            "--loss: weight of tracking_mse_mm2 must be > 0 and finite, got 'nan'",
+        ),
+        (
+            [
+                "tune",
+                FLEX,
+                "--wrt",
+                "controller.kp",
+                "--steps",
+                "1",
+                "--out",
+                "o",
+                "--loss",
+                "active_effort=-1",
+            ],
+            "--loss: weight of active_effort must be > 0 and finite, got '-1'",
+        ),
     ],
 )
 def test_train_evaluate_and_parser_errors_are_one_line(capsys, tmp_path, monkeypatch, argv, key):

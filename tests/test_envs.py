@@ -282,6 +282,8 @@ def test_info_like_has_the_structure_of_a_steps_info(task):
         ({"obs_noise": -0.1}, "make_params: obs_noise: must be >= 0, got -0.1"),
         ({"delay": 1.5}, "make_params: delay: must be a whole number of control steps"),
         ({"strength": (1, 0, 1, 1)}, "make_params: strength: must be > 0"),
+        ({"strength": (1.0, 0.5)}, "make_params: strength: must be one factor or one per MTU (4)"),
+        ({"length_range": (0.5, 1.0, 1.6)}, "make_params: length_range: must be (lo, hi) with"),
         ({"randomise": {"mass": (1.2, 0.8)}}, "make_params: randomise.mass: must be (lo, hi)"),
         ({"randomise": {"masses": 1}}, "make_params: randomise: must be a dict of mass, kse,"),
         ({"randomise": {"attachment": -1e-3}}, "make_params: randomise.attachment: must be >="),
@@ -298,6 +300,46 @@ def test_make_params_refuses_bad_values_in_one_line(overrides, message):
     with pytest.raises(ValueError) as e:
         envs.PhalangeTrack().make_params(**overrides)
     assert str(e.value).startswith(message) and "\n" not in str(e.value), str(e.value)
+
+
+def _ranges(env, **fields):
+    r = env.default_ranges()
+    new = [jnp.asarray(v, jnp.float64) for v in fields.values()]
+    return eqx.tree_at(lambda r: [getattr(r, k) for k in fields], r, new)
+
+
+@pytest.mark.parametrize(
+    "task, ranges, message",
+    [
+        ("PhalangeTrack", {"kind_probs": (0, 0, 0)}, "kind_probs: must be >= 0 with a positive"),
+        ("PhalangeTrack", {"rise": (0.0, 1.0)}, "rise: must be (lo, hi) with lo > 0 [s]"),
+        ("PhalangeTrack", {"dwell": (-1.0, 1.0)}, "dwell: must be (lo, hi) with lo >= 0"),
+        ("PhalangeTrack", {"amplitude": (0.5, 0.2)}, "amplitude: must be (lo, hi) with lo <="),
+        ("PhalangeTrack", {"rpm": (12.0, np.nan)}, "rpm: must be finite, got [12.0, nan]"),
+        ("PhalangeReach", {"rise": (0.0, 0.0)}, "rise: must be (lo, hi) with lo > 0 [s]"),
+        ("FingerPose", {"low": np.ones((3, 3))}, "low: must be <= ranges.high entry by entry"),
+    ],
+)
+def test_make_params_refuses_bad_task_ranges_in_one_line(task, ranges, message):
+    """A task's ranges: the draws would otherwise come out NaN (kind_probs summing to 0,
+    a zero rise) or outside what was asked, without an error."""
+    env = envs.ENVS[task]()
+    with pytest.raises(ValueError) as e:
+        env.make_params(ranges=_ranges(env, **ranges))
+    assert str(e.value).startswith(f"make_params: ranges.{message}") and "\n" not in str(e.value)
+
+
+def test_gymnasium_adapters_refuse_params_they_would_misuse():
+    """Options beside `params=` would be dropped, and a delay above the env's max_delay
+    clamped by the traced lookup: both refused before anything compiles."""
+    p = envs.PhalangeTrack().make_params(delay=8)
+    with pytest.raises(TypeError, match="^dt: give it to env.make_params, not beside params=$"):
+        envs.PhalangeGymEnv(params=p, dt=0.005)
+    message = r"^params: delay = 8 control steps > the env's max_delay = 2$"
+    with pytest.raises(ValueError, match=message):
+        envs.PhalangeGymEnv(params=p, max_delay=2)
+    with pytest.raises(ValueError, match=message):
+        envs.PhalangeVectorEnv(2, params=p, max_delay=2)
 
 
 @pytest.mark.parametrize(

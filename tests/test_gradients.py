@@ -332,6 +332,15 @@ def test_tuning_stops_on_non_finite_loss_and_keeps_best(tmp_path, capsys):
     assert float(kept.params.controller.kp) == pytest.approx(50.0)
 
 
+def test_one_mtus_gain_is_one_log_parameter():
+    """An indexed path (`--per-mtu --wrt controller.kp[2]`) gets its leaf's schema: one
+    number, in log space as the gain is positive."""
+    cfg = per_mtu(jp.load_config(config_path("flexion_fast")))
+    space = ParamSpace.build(cfg.params, ["controller.kp[2]", "controller.rd"])
+    assert (space.shapes, space.log, space.size) == (((), (4,)), (True, True), 5)
+    assert _names(space) == ["controller.kp[2]", *(f"controller.rd[{i}]" for i in range(4))]
+
+
 def test_history_columns_of_a_matrix_leaf_stay_one_field_each():
     """A (K, 3) leaf's columns are named command.offsets[k,j]: the CSV quotes them, so
     a reader gets one field per column back (the end-to-end run below is slow)."""

@@ -137,6 +137,31 @@ def _cli(*args):
     )
 
 
+@pytest.mark.parametrize(
+    "field, value, message",
+    [
+        ("gamma", 1.0, "gamma: must be in (0, 1), got 1.0"),
+        ("lr", 0.0, "lr: must be > 0, got 0.0"),
+        ("lr", float("inf"), "lr: must be > 0, got inf"),
+        ("minibatches", 0, "minibatches: must be >= 1, got 0"),
+        ("seed", -1, "seed: must be in [0, 2**32), got -1"),
+        ("env", "Nope", "env: expected one of FingerPose, "),
+        ("total_steps", 100, "total_steps: must be >= num_envs x rollout = 4096, got 100"),
+        ("minibatches", 3, "num_envs x rollout: must be divisible by minibatches = 3"),
+    ],
+)
+def test_training_configs_refuse_bad_values_in_one_line(field, value, message):
+    with pytest.raises(ValueError) as e:
+        ppo.PPOConfig(**{field: value})
+    assert str(e.value).startswith(message) and "\n" not in str(e.value), str(e.value)
+    from jaxphal.train.sb3 import SB3Config
+
+    with pytest.raises(ValueError, match=r"^seed: must be in \[0, 2\*\*32\), got -1$"):
+        SB3Config(seed=-1)
+    with pytest.raises(ValueError, match="^checkpoint_every: must be >= 1 iteration, got 0$"):
+        ppo.train(ppo.PPOConfig(), "unused", checkpoint_every=0)
+
+
 @pytest.mark.parametrize("command", ["train", "evaluate"])
 def test_cli_help(command):
     r = _cli(command, "--help")
@@ -243,6 +268,9 @@ def test_evaluate_refuses_checkpoints_of_different_envs(short_run, tmp_path):
     assert r.returncode == 2 and "Traceback" not in r.stderr
     assert r.stderr.strip().endswith("one env per evaluation"), r.stderr
     assert len(r.stderr.strip().splitlines()) == 1, r.stderr
+    r = _cli("evaluate", "--checkpoint", str(out / "checkpoint.eqx"), "--env", "PhalangeReach")
+    assert r.returncode == 2 and "Traceback" not in r.stderr
+    assert r.stderr.strip().endswith("trained on PhalangeTrack, got 'PhalangeReach'"), r.stderr
 
 
 @pytest.mark.slow  # CI time: the short PPO run (or two rollouts) costs minutes

@@ -155,6 +155,8 @@ SET_BAD = [
     ("mtu.insertions[1,2]", np.inf, "mtu.insertions[1,2]: must be finite, got inf"),
     ("controller.kp", "fast", "controller.kp: expected a number"),
     ("controller.kp[2]", 1.0, "controller.kp[2]: controller.kp is one value for every MTU"),
+    ("trajectory.rpm", 10.0, "trajectory.rpm: not used by trajectory.kind = 'flexion'"),
+    ("drive.kr[0]", 1.0, "drive.kr[0]: not used by trajectory.kind = 'flexion'"),
 ]
 
 
@@ -187,6 +189,7 @@ GRID_BAD = [
     ({"trajectory.amplitude": [0.5, 2.0]}, "trajectory.amplitude: must be within +-pi/2"),
     ({"controller.kp": [1.0], "controller.pretension": [0.0]}, "controller.pretension"),
     ({"mtu.insertions[0,0]": [0.0, 1.0]}, "mtu.insertions[0]: [1.0, 0.01, "),  # 1 m off
+    ({"trajectory.radius": [0.01]}, "trajectory.radius: not used by trajectory.kind = 'flexion'"),
 ]
 
 

@@ -23,6 +23,7 @@ best.eqx/.json; the final evaluation scores that one.
 from __future__ import annotations
 
 import dataclasses
+import math
 import time
 from pathlib import Path
 
@@ -36,6 +37,29 @@ from jaxphal.envs import policies
 from jaxphal.files import clear_outputs, csv_text, write_atomic, write_json
 
 from . import _agent
+
+_COUNTS = ("total_steps", "num_envs", "rollout", "epochs", "minibatches", "hidden")
+_PPO_RULES = {  # PPOConfig field: (test, rule)
+    **dict.fromkeys((*_COUNTS, "select_episodes"), (lambda v: v >= 1, ">= 1")),
+    "select_every": (lambda v: v >= 0, ">= 0 (0: keep the last)"),
+    "gamma": (lambda v: 0 < v < 1, "in (0, 1)"),
+    "gae_lambda": (lambda v: 0 <= v <= 1, "in [0, 1]"),
+    **dict.fromkeys(("clip", "lr", "max_grad_norm", "reward_scale"), (lambda v: v > 0, "> 0")),
+    **dict.fromkeys(("vf_coef", "ent_coef"), (lambda v: v >= 0, ">= 0")),
+    "seed": (lambda v: 0 <= v < 2**32, "in [0, 2**32)"),
+}
+
+
+def check_fields(cfg, fields) -> None:
+    """One-line ValueErrors naming the field of `cfg` (a training config with an `env`)
+    that breaks its rule in `_PPO_RULES`, as the config's checks do."""
+    if cfg.env not in envs.ENVS:
+        raise ValueError(f"env: expected one of {', '.join(sorted(envs.ENVS))}, got {cfg.env!r}")
+    for field in fields:
+        ok, rule = _PPO_RULES[field]
+        value = getattr(cfg, field)
+        if not (math.isfinite(value) and ok(value)):
+            raise ValueError(f"{field}: must be {rule}, got {value!r}")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -60,9 +84,22 @@ class PPOConfig:
     select_every: int = 25  # iterations between scorings for best.eqx (0: keep the last)
     select_episodes: int = 16
 
+    def __post_init__(self):
+        check_fields(self, _PPO_RULES)
+        batch = self.num_envs * self.rollout
+        if self.total_steps < batch:
+            raise ValueError(
+                f"total_steps: must be >= num_envs x rollout = {batch}, got {self.total_steps}"
+            )
+        if batch % self.minibatches:
+            raise ValueError(
+                f"num_envs x rollout: must be divisible by minibatches = {self.minibatches}, "
+                f"got {self.num_envs} x {self.rollout}"
+            )
+
     @property
     def iterations(self) -> int:
-        return max(1, self.total_steps // (self.num_envs * self.rollout))
+        return self.total_steps // (self.num_envs * self.rollout)
 
 
 # What `train` writes into its output directory.
@@ -230,6 +267,10 @@ def train(
     """Run PPO for `cfg`; returns the metrics history, the final model and the best one
     (`best`, the last when `select_every` is 0), and with `eval_episodes` the best's
     evaluation (`eval`)."""
+    if not checkpoint_every >= 1:
+        raise ValueError(f"checkpoint_every: must be >= 1 iteration, got {checkpoint_every!r}")
+    if not eval_episodes >= 0:
+        raise ValueError(f"eval_episodes: must be >= 0, got {eval_episodes!r}")
     from tqdm.auto import tqdm
 
     env, params, acfg, init, iteration = make(cfg)
@@ -296,12 +337,13 @@ def train(
             },
         }
         row["select_return"] = float("nan")
-        if cfg.select_every and ((i + 1) % cfg.select_every == 0 or i + 1 == cfg.iterations):
+        scoring = cfg.select_every and ((i + 1) % cfg.select_every == 0 or i + 1 == cfg.iterations)
+        if scoring:
             row["select_return"] = float(score(model))
-            if row["select_return"] > best_return:
-                best, best_return = model, row["select_return"]
-                _agent.save(best_path, model, {**meta(i + 1), "select_return": best_return})
-        history.append(row)
+        history.append(row)  # before best.json is written, so its history ends at its row
+        if scoring and row["select_return"] > best_return:
+            best, best_return = model, row["select_return"]
+            _agent.save(best_path, model, {**meta(i + 1), "select_return": best_return})
         bar.set_postfix(ret=f"{row['episode_return']:.2f}", err=f"{row['tip_error_mm']:.2f}mm")
         if (i + 1) % checkpoint_every == 0 or i + 1 == cfg.iterations:
             _agent.save_tree(out / "optimizer.eqx", opt_state)

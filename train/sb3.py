@@ -48,6 +48,11 @@ class SB3Config:
     total_steps: int = 300_000
     seed: int = 0
 
+    def __post_init__(self):
+        from .ppo import check_fields
+
+        check_fields(self, ("total_steps", "seed"))
+
 
 def learn(cfg: SB3Config, out: Path, *, progress: bool = True, save_every: int = 50_000) -> dict:
     """Train SB3 PPO (defaults) for `cfg`; returns run.json's contents."""
