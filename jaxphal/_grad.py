@@ -296,6 +296,8 @@ def tune(
         raise ConfigError(f"--steps: must be >= 1, got {steps}")
     if not (lr > 0 and math.isfinite(lr)):
         raise ConfigError(f"--lr: must be > 0, got {lr}")
+    if not (clip > 0 and math.isfinite(clip)):
+        raise ConfigError(f"clip: must be > 0 (a global gradient norm), got {clip}")
     work = Config(config.params, dataclasses.replace(config.options, energy=False))
     space = ParamSpace.build(work.params, wrt)
     mode = choose_mode(mode, space.size)

@@ -16,7 +16,7 @@ import jaxphal as jp
 from conftest import config_path
 from jaxphal import _metrics
 from jaxphal._cli import main
-from jaxphal._config import per_mtu
+from jaxphal._config import ConfigError, per_mtu
 from jaxphal._grad import (
     Objective,
     ParamSpace,
@@ -339,6 +339,17 @@ def test_one_mtus_gain_is_one_log_parameter():
     space = ParamSpace.build(cfg.params, ["controller.kp[2]", "controller.rd"])
     assert (space.shapes, space.log, space.size) == (((), (4,)), (True, True), 5)
     assert _names(space) == ["controller.kp[2]", *(f"controller.rd[{i}]" for i in range(4))]
+
+
+@pytest.mark.parametrize(
+    "option, message",
+    [({"lr": -1.0}, "--lr: must be > 0"), ({"clip": 0.0}, "clip: must be > 0")],
+)
+def test_tune_refuses_bad_optimiser_settings_before_compiling(tmp_path, option, message):
+    cfg = jp.load_config(config_path("flexion_fast"))
+    with pytest.raises(ConfigError, match=f"^{message}"):
+        tune(cfg, ["controller.kp"], Objective.parse("default"), 1, tmp_path, **option)
+    assert list(tmp_path.iterdir()) == []
 
 
 def test_history_columns_of_a_matrix_leaf_stay_one_field_each():
