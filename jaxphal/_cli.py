@@ -819,8 +819,9 @@ def build_parser() -> argparse.ArgumentParser:
         "--chunk",
         type=int,
         metavar="N",
-        help="members per device per compiled call (default: all at once); "
-        "bounds memory and sets the resume granularity",
+        help="members per device per compiled call (default: all at once; on CPU one at "
+        "a time for a chain, where that is faster); bounds memory and sets the resume "
+        "granularity",
     )
     p.add_argument(
         "--cpu-devices",

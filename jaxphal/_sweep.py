@@ -194,6 +194,16 @@ def _fingerprint(config: Config, grid: dict[str, np.ndarray], zipped: bool, size
     return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
 
+def chunk_per_device(config: Config, n: int, devices, chunk: int | None = None) -> int:
+    """Members per device per compiled call of a sweep of `n` members: `chunk`, or by
+    default all at once, but on CPU devices a chain's members one at a time (measured on
+    the finger's 159 states: vmapped, its Jacobians and LUs cost more per member than one
+    solve does; docs/performance.md, "Sweep throughput")."""
+    if chunk is None and devices[0].platform == "cpu" and config.params.n_segment > 1:
+        return 1
+    return math.ceil(n / len(devices)) if chunk is None else chunk
+
+
 def sweep(
     config: Config,
     grid: Mapping[str, np.ndarray],
@@ -213,8 +223,9 @@ def sweep(
     Every grid value gets the config's checks (`jaxphal._config.check_values`: e.g.
     ``mtu.kse: must be > 0, got -100000.0``) before anything compiles or is written.
 
-    Members are vmapped in chunks of `chunk` per device (default: all members in one
-    chunk, rounded up to a multiple of the device count). A member whose solve fails is
+    Members are vmapped in chunks of `chunk` per device (default: `chunk_per_device`,
+    all members in one chunk, rounded up to a multiple of the device count, but a chain's
+    one at a time on CPU devices). A member whose solve fails is
     marked in the `status` column; the others complete. With `out`, every finished
     chunk is written to `out/chunks/` at once and `out/results.csv` is rebuilt, so
     `resume=True` picks up where an interrupted sweep stopped.
@@ -247,7 +258,7 @@ def sweep(
     devices = list(jax.devices()) if devices is None else list(devices)
     devices.sort(key=lambda d: d.process_index)  # rows are gathered in process order
     n_dev = len(devices)
-    per_device = math.ceil(n / n_dev) if chunk is None else chunk
+    per_device = chunk_per_device(config, n, devices, chunk)
     if per_device < 1:
         raise ConfigError(f"--chunk: must be >= 1, got {per_device}")
     size = per_device * n_dev  # members per call

@@ -642,7 +642,9 @@ def test_gymnasium_wrappers_step_the_env(task):
     RescaleAction clip too), so the bare env given the mapped actions earns the same
     rewards; TimeLimit truncates, RecordEpisodeStatistics sums the bare rewards of the
     episode, NormalizeReward and NormalizeObservation return finite values from their
-    running statistics, FlattenObservation keeps the flat observation."""
+    running statistics, FlattenObservation keeps the flat observation. (Random activations
+    throw the finger out of its joint range within a few steps: the wrapped env then ends
+    its episode where the bare env does.)"""
     from gymnasium import wrappers as w
 
     n = 12
@@ -661,14 +663,19 @@ def test_gymnasium_wrappers_step_the_env(task):
     raw_rewards, rewards = [], []
     for i, a in enumerate(acts):
         obs, r, term, trunc, info = env.step(a.astype(np.float32))
-        raw_rewards.append(raw.step(-1.0 + 2.0 * np.clip(a, 0.0, 1.0))[1])
+        _, raw_r, raw_term, *_ = raw.step(-1.0 + 2.0 * np.clip(a, 0.0, 1.0))
+        raw_rewards.append(raw_r)
         rewards.append(r)
         assert obs.shape == raw.observation_space.shape and np.isfinite(obs).all()
-        assert not term and trunc == (i == n - 1)
-    assert info["episode"]["l"] == n
+        assert term == raw_term and trunc == (i == n - 1)
+        if term:
+            break
+    steps = len(rewards)
+    assert steps == n if task == "PhalangeTrack" else steps > 1
+    assert info["episode"]["l"] == steps
     assert info["episode"]["r"] == pytest.approx(sum(raw_rewards), rel=1e-6)
     assert np.isfinite(rewards).all() and not np.allclose(rewards, raw_rewards)
-    assert env.get_wrapper_attr("obs_rms").count > n
+    assert env.get_wrapper_attr("obs_rms").count > steps
 
 
 def test_env_instances_share_their_compiled_programs():
@@ -855,7 +862,7 @@ def variant_env(request):
 
 @pytest.fixture(scope="module")
 def run_variant(variant_env):
-    """(obs (T+1, obs), start state, states (T,), terminated (T,)) of the steps of
+    """(obs (T+1, obs), start state, states (T,), termination reasons (T,)) of the steps of
     `actions` (T, n) from the reset of `key` under `params`: one compiled program for
     every variant (T = 40 throughout)."""
     env = variant_env
@@ -866,12 +873,12 @@ def run_variant(variant_env):
 
         def body(s, xs):
             k, a = xs
-            o, s, _, te, *_ = env.step_env(k, s, a, params)
-            return s, (o, s, te)
+            o, s, *_, info = env.step_env(k, s, a, params)
+            return s, (o, s, info["termination_reason"])
 
         keys = jax.random.split(jax.random.fold_in(key, 7), actions.shape[0])
-        _, (o, ss, te) = jax.lax.scan(body, s, (keys, actions))
-        return jnp.concatenate([obs[None], o]), s, ss, te
+        _, (o, ss, reason) = jax.lax.scan(body, s, (keys, actions))
+        return jnp.concatenate([obs[None], o]), s, ss, reason
 
     return run
 
@@ -1009,7 +1016,7 @@ def test_randomisation_draws_within_ranges_per_episode(variant_env, run_variant)
     for off in (draws.origins, draws.via, draws.insertions):
         off = np.asarray(off)
         assert off.size == 0 or 2.5e-4 < np.abs(off).max() <= 5e-4
-    obs, s0, _, te = run_variant(params, keys[0], _actions(env))
+    obs, s0, _, reason = run_variant(params, keys[0], _actions(env))
     m, d = params.physics.mtu, s0.draw
     y = phys.readout(s0.plant, params.physics)
     rot = np.asarray(y.rot).reshape(n_seg, 3, 3)
@@ -1027,7 +1034,16 @@ def test_randomisation_draws_within_ranges_per_episode(variant_env, run_variant)
     assert np.abs(np.asarray(s0.rest_length) - nominal).max() > 1e-5  # the draw moved them
     ep = _env.plant_physics(s0, params)
     np.testing.assert_allclose(np.asarray(ep.mtu.kse), np.asarray(m.kse) * np.asarray(d.kse))
-    assert np.isfinite(np.asarray(obs)).all() and not np.asarray(te).any()
+    # The episode runs: on the phalange to its end; the finger, which open-loop
+    # activations throw out of its joint range within ~0.1 s, ends on that range.
+    reason = np.asarray(reason)
+    ended = np.flatnonzero(reason)
+    end = ended[0] if ended.size else len(reason)
+    assert np.isfinite(np.asarray(obs)[: end + 2]).all()
+    if n_seg == 1:
+        assert not ended.size
+    else:
+        assert not ended.size or reason[end] == envs.REASONS.index("joint_range")
 
 
 @pytest.mark.parametrize(

@@ -44,6 +44,18 @@ def table(config):
     return sweep(config, GRID, chunk=2).table
 
 
+def test_default_chunks_batch_the_phalange_and_loop_over_a_chain():
+    """On CPU a sweep vmaps the phalange's members all at once (per device) and runs a
+    chain's one at a time, where a vmapped solve costs more per member than one of its own
+    (docs/performance.md); a given chunk is kept."""
+    cpu = jax.devices("cpu")
+    phalange, finger = (jaxphal.load_config(c) for c in ("flexion_fast", "finger"))
+    assert _sweep.chunk_per_device(phalange, 256, cpu[:1]) == 256
+    assert _sweep.chunk_per_device(phalange, 255, cpu[:1] * 2) == 128
+    assert _sweep.chunk_per_device(finger, 256, cpu[:1]) == 1
+    assert _sweep.chunk_per_device(finger, 256, cpu[:1], chunk=8) == 8
+
+
 def test_rows_equal_single_solves(config, table):
     assert list(table["status"]) == ["ok"] * 4
     for i in range(4):
