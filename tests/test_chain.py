@@ -280,7 +280,8 @@ def test_tune_finger_per_mtu_gains_and_joint_offsets_via_the_cli(tmp_path):
     gains = [f"controller.kp[{i}]" for i in range(6)]
     knots = [f"command.offsets[{k},{j},{a}]" for k in range(2) for j in range(3) for a in range(3)]
     assert len(rows) == 2 and set(gains + knots) <= set(rows[0])
-    assert all(float(rows[0][c]) == 6700.0 for c in gains)
+    # The gains are tuned in log space: the first row holds exp(log(6700)), what was run.
+    assert all(float(rows[0][c]) == pytest.approx(6700.0, rel=1e-14) for c in gains)
     assert all(float(rows[0][c]) == 0.0 for c in knots)  # --knots starts from zeros
     assert all(float(rows[1][c]) != float(rows[0][c]) for c in gains + knots)
     best = jp.load_config(out / "best.toml").params
