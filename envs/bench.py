@@ -3,7 +3,9 @@
 Per task (PhalangeTrack, FingerTrack), three ways of stepping it with uniform random
 activations near the start equilibrium, compile excluded, best of `args.repeats`
 rounds:
-- one Gymnasium env (`gymnasium.make`, Python loop, one jitted step per call);
+- one Gymnasium env (`gymnasium.make`, Python loop, one jitted step per call), and
+  the same at the peer's 20 ms control interval (`PEER_DT`; the substeps and Jacobians
+  per interval scaled with it, so each substep is the default's);
 - a 64-env vector env (`gymnasium.make_vec(..., vectorization_mode="vector_entry_point")`);
 - the JAX-native env, 256 envs (`vmap`) inside one `lax.scan`.
 Reported in env steps per second and simulated seconds per wall second, with the time
@@ -29,15 +31,21 @@ from jaxphal._cli import EXIT_FAILED, CLIError
 from . import IDS
 from ._gym import ENVS
 
-LABELS = ("gymnasium, 1 env", "gymnasium vector, 64 envs", "JAX-native, 256 envs in lax.scan")
+LABELS = (
+    "gymnasium, 1 env",
+    "gymnasium vector, 64 envs",
+    "JAX-native, 256 envs in lax.scan",
+    "gymnasium, 1 env, 20 ms control",
+)
 # Env steps/s the phalange must reach (none set for the finger yet).
-TARGETS = {"PhalangeTrack": dict(zip(LABELS, (200.0, 5_000.0, 10_000.0), strict=True))}
+TARGETS = {"PhalangeTrack": dict(zip(LABELS[:3], (200.0, 5_000.0, 10_000.0), strict=True))}
 # Steps per round: one env, vector env (x 64), JAX-native (x 256): the finger's cost
 # ~20x more a step (a Jacobian per millisecond of its 81-state plant).
 SIZES = {"PhalangeTrack": (200, 50, 100), "FingerTrack": (50, 5, 5)}
 # The peer: MyoSuite 3's finger reach (5 MTUs, 4 hinges, 20 ms control), stepped 500
 # times alone and 20 times as 64 synchronous envs (and as many asynchronous ones as cores).
 PEER = ("myoFingerReachRandom-v0", 500, 20)
+PEER_DT = 0.02  # [s] MyoSuite's finger envs' control interval
 # In simulated seconds per wall second: jaxphal's one env against MyoSuite's one env, and
 # the JAX-native batch against MyoSuite's best vector env, at least.
 PEER_TARGETS = {"one env": 1.0, "batch": 5.0}
@@ -75,18 +83,28 @@ def _bench_task(task: str, repeats: int, peer: str | None = None) -> dict:
         return np.clip(a0 + rng.uniform(-0.1, 0.1, (*shape, fenv.num_actions)), -1.0, 1.0)
 
     ready = {}
-    t = time.perf_counter()
-    env = gym.make(IDS[task])
-    env.reset(seed=0)
     acts = near_start(n1)
-    env.step(acts[0])
-    ready[LABELS[0]] = time.perf_counter() - t
 
-    def single():
-        for a in acts:
-            _, _, term, trunc, _ = env.step(a)
-            if term or trunc:
-                env.reset()
+    def single(label, **options):
+        t = time.perf_counter()
+        env = gym.make(IDS[task], **options)
+        env.reset(seed=0)
+        env.step(acts[0])
+        ready[label] = time.perf_counter() - t
+
+        def run():
+            for a in acts:
+                _, _, term, trunc, _ = env.step(a)
+                if term or trunc:
+                    env.reset()
+
+        return env, run
+
+    dt = float(params.dt)
+    env, run_single = single(LABELS[0])
+    scale = round(PEER_DT / dt)  # the same substeps, `scale` times as many per interval
+    coarse = dict(dt=PEER_DT, n_sub=fenv.n_sub * scale, n_jac=fenv.n_jac * scale)
+    env_coarse, run_coarse = single(LABELS[3], **coarse)
 
     t = time.perf_counter()
     venv = gym.make_vec(IDS[task], num_envs=64, vectorization_mode="vector_entry_point")
@@ -125,9 +143,10 @@ def _bench_task(task: str, repeats: int, peer: str | None = None) -> dict:
     ready[LABELS[2]] = time.perf_counter() - t
 
     fns = {
-        LABELS[0]: (n1, single),
+        LABELS[0]: (n1, run_single),
         LABELS[1]: (n2 * 64, vector),
         LABELS[2]: (n_envs * n3, lambda: jax.block_until_ready(run(key))),
+        LABELS[3]: (n1, run_coarse),
     }
     seconds = {label: [] for label in fns}
     peers = []
@@ -138,16 +157,15 @@ def _bench_task(task: str, repeats: int, peer: str | None = None) -> dict:
             t = time.perf_counter()
             fn()
             seconds[label].append(time.perf_counter() - t)
-    env.close()
-    venv.close()
+    for e in (env, venv, env_coarse):
+        e.close()
 
-    dt = float(params.dt)
     rows = {}
     for label, (steps, _) in fns.items():
         r = rows[label] = {"steps": steps, "seconds": min(seconds[label])}
         r["ready_s"] = ready[label]
         r["steps_per_s"] = steps / r["seconds"]
-        r["sim_per_wall"] = r["steps_per_s"] * dt
+        r["sim_per_wall"] = r["steps_per_s"] * (PEER_DT if label == LABELS[3] else dt)
         r["target"] = TARGETS.get(task, {}).get(label)
     print(
         f"\n== env: {task}, random activations within 0.05 of the start's, dt = "
@@ -190,13 +208,16 @@ def _peer_rows(peers: list[dict], ours: dict) -> dict:
             + (f" {min(p['ready_s'] for p in peers):10.1f}s" if label == "1 env" else "")
         )
     vec = max(r["sim_per_wall"] for label, r in rows.items() if "vector" in label)
+    one = rows["1 env"]["sim_per_wall"]
     ratios = {
-        "one env": ours[LABELS[0]]["sim_per_wall"] / rows["1 env"]["sim_per_wall"],
+        "one env": ours[LABELS[0]]["sim_per_wall"] / one,
+        "one env, 20 ms control": ours[LABELS[3]]["sim_per_wall"] / one,
         "batch": ours[LABELS[2]]["sim_per_wall"] / vec,
     }
     print(
         f"in simulated time, against {PEER[0]} (MyoSuite {peers[0]['versions']['myosuite']}): "
-        f"one env {ratios['one env']:.2f}x (target >= {PEER_TARGETS['one env']:g}x), "
+        f"one env {ratios['one env']:.2f}x, at MyoSuite's {dt * 1e3:g} ms control "
+        f"{ratios['one env, 20 ms control']:.2f}x (target >= {PEER_TARGETS['one env']:g}x), "
         f"JAX-native batch vs MyoSuite's best vector env {ratios['batch']:.2f}x "
         f"(target >= {PEER_TARGETS['batch']:g}x)"
     )

@@ -21,8 +21,9 @@ Sections (``--only``):
   right-hand side in numba under numbalsoda's LSODA (tests/reference_numba.py, source
   checkouts) in a serial loop, with each solve's COM error against a tight reference,
   and both again with jaxphal's tolerances loosened to numbalsoda's accuracy;
-- ``env`` (added by the CLI from `jaxphal.envs.bench`): env steps/s of one Gymnasium env,
-  a 64-env vector env and 256 JAX-native envs stepped inside `lax.scan`, and with
+- ``env`` (added by the CLI from `jaxphal.envs.bench`): env steps/s of one Gymnasium env
+  (also at MyoSuite's 20 ms control interval), a 64-env vector env and 256 JAX-native
+  envs stepped inside `lax.scan`, and with
   ``--peer-python`` MyoSuite's finger env in that interpreter, in rounds with them;
 - ``gains`` (only with ``--only``: tens of minutes): the K_P x R_D gain range of every
   case, swept in one pass and with slow members re-run, steps per member and the
