@@ -255,6 +255,26 @@ def test_bench_profile_reports_time_by_kind_of_xla_op(tmp_path, capsys):
     assert any(line.split()[:1] == ["triangular_solve"] for line in out.splitlines())
 
 
+def test_bench_env_ratios_against_the_peer_in_simulated_time(capsys):
+    """The env section's ratios against MyoSuite (a made-up round of its script's JSON):
+    simulated s per wall s, jaxphal's one env at its own and at MyoSuite's control
+    interval against MyoSuite's one env, the batch against MyoSuite's faster vector env."""
+    from jaxphal.envs import bench
+
+    peer = {
+        "dt": 0.02,
+        "ready_s": 0.9,
+        "versions": {"myosuite": "3.0.0"},
+        "single": {"steps": 500, "seconds": 0.125},  # 80 sim s / wall s
+        "sync": {"steps": 1280, "seconds": 0.4},  # 64
+        "async": {"num_envs": 2, "steps": 1280, "seconds": 0.32},  # 80
+    }
+    ours = dict(zip(bench.LABELS, ({"sim_per_wall": v} for v in (20.0, 200.0, 400.0, 40.0))))
+    ratios = bench._peer_rows([peer, {**peer, "single": {"steps": 500, "seconds": 0.25}}], ours)
+    assert ratios["ratios"] == {"one env": 0.25, "one env, 20 ms control": 0.5, "batch": 5.0}
+    assert "at MyoSuite's 20 ms control 0.50x" in capsys.readouterr().out
+
+
 def test_config_round_trip(tmp_path):
     for case in ("flexion", "adduction", "circumduction"):
         cfg = jp.load_config(config_path(case))
