@@ -349,6 +349,25 @@ class PhalangeEnv:
         if self.n_sub % self.n_jac:
             raise ValueError(f"n_jac: must divide n_sub = {self.n_sub}, got {self.n_jac}")
 
+    @classmethod
+    def at_interval(cls, dt: float, **static):
+        """The env for a control interval of `dt` [s] (give it `make_params(dt=dt)`) with
+        the substeps and Jacobians of the default interval (`n_sub` and `n_jac` of
+        `cls(**static)` over its default dt): n_sub = dt / substep, which must be a whole
+        number, and n_jac the fewest divisors of n_sub that form a Jacobian as often."""
+        base = cls(**static)
+        dt0 = {**_DEFAULTS, **cls.defaults}["dt"]
+        ratio = float(dt) / dt0
+        n_sub = round(ratio * base.n_sub) if math.isfinite(ratio) else 0
+        if not (n_sub >= 1 and abs(ratio * base.n_sub - n_sub) < 1e-9):
+            substep = 1e3 * dt0 / base.n_sub
+            raise ValueError(
+                f"dt: must be a whole multiple of {cls.name}'s {substep:g} ms substep, got {dt!r}"
+            )
+        need = ratio * base.n_jac - 1e-9
+        n_jac = min(d for d in range(1, n_sub + 1) if n_sub % d == 0 and d >= need)
+        return dataclasses.replace(base, n_sub=n_sub, n_jac=n_jac)
+
     # ------------------------------------------------------------------ params
     def default_ranges(self):
         raise NotImplementedError

@@ -102,9 +102,8 @@ def _bench_task(task: str, repeats: int, peer: str | None = None) -> dict:
 
     dt = float(params.dt)
     env, run_single = single(LABELS[0])
-    scale = round(PEER_DT / dt)  # the same substeps, `scale` times as many per interval
-    coarse = dict(dt=PEER_DT, n_sub=fenv.n_sub * scale, n_jac=fenv.n_jac * scale)
-    env_coarse, run_coarse = single(LABELS[3], **coarse)
+    coarse = ENVS[task].at_interval(PEER_DT)  # the same substeps, more per interval
+    env_coarse, run_coarse = single(LABELS[3], dt=PEER_DT, n_sub=coarse.n_sub, n_jac=coarse.n_jac)
 
     t = time.perf_counter()
     venv = gym.make_vec(IDS[task], num_envs=64, vectorization_mode="vector_entry_point")

@@ -487,7 +487,15 @@ def cmd_bench(args) -> int:
 
 # `jaxphal train` options of --algo ppo only, and their defaults.
 PPO_OPTIONS = dict(
-    num_envs=128, rollout=32, lr=3e-4, hidden=128, checkpoint_every=50, eval_episodes=16
+    num_envs=128,
+    rollout=32,
+    lr=3e-4,
+    hidden=128,
+    dt=None,
+    gamma=0.99,
+    reward_scale=10.0,
+    checkpoint_every=50,
+    eval_episodes=16,
 )
 
 
@@ -516,15 +524,22 @@ def cmd_train(args) -> int:
             f"--num-envs x --rollout: must be divisible by {minibatches}, "
             f"got {args.num_envs} x {args.rollout}"
         )
-    cfg = ppo.PPOConfig(
-        env=args.env,
-        total_steps=args.steps,
-        num_envs=args.num_envs,
-        rollout=args.rollout,
-        lr=args.lr,
-        hidden=args.hidden,
-        seed=args.seed,
-    )
+    try:
+        cfg = ppo.PPOConfig(
+            env=args.env,
+            total_steps=args.steps,
+            num_envs=args.num_envs,
+            rollout=args.rollout,
+            lr=args.lr,
+            hidden=args.hidden,
+            seed=args.seed,
+            dt=args.dt,
+            gamma=args.gamma,
+            reward_scale=args.reward_scale,
+        )
+    except ValueError as e:  # "field: rule", the field an option here
+        field, rule = str(e).split(":", 1)
+        raise CLIError(f"--{field.replace('_', '-')}:{rule}") from None
     if args.eval_episodes < 0:
         raise CLIError(f"--eval-episodes: must be >= 0, got {args.eval_episodes}")
     try:
@@ -574,6 +589,7 @@ def cmd_evaluate(args) -> int:
     from .files import write_json
     from .train import _agent
     from .train.evaluate import evaluate, learning_curve, print_table
+    from .train.ppo import interval_env
 
     if args.episodes <= 0:
         raise CLIError(f"--episodes: must be > 0, got {args.episodes}")
@@ -619,8 +635,14 @@ def cmd_evaluate(args) -> int:
         raise CLIError(f"--env: expected one of {', '.join(sorted(ENVS))}, got {name!r}")
     if args.curve and not metas:
         raise CLIError("--curve: needs --checkpoint")
-    env = ENVS[name]()
-    rows = evaluate(env, env.default_params, agents, args.episodes, args.seed, training=training)
+    dts = {m["ppo"].get("dt") for m in metas} | ({None} if "sb3_ppo" in agents else set())
+    dts = dts or {None}  # SB3's runs (and baselines alone): the default interval
+    if len(dts) > 1:
+        raise CLIError(
+            f"--checkpoint: trained at different control intervals {sorted(dts, key=str)}"
+        )
+    env, params = interval_env(name, dts.pop())
+    rows = evaluate(env, params, agents, args.episodes, args.seed, training=training)
     print_table(rows, f"{name}: {args.episodes} episodes, seed {args.seed}")
     if args.json:
         write_json(args.json, rows)
@@ -913,6 +935,24 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--rollout", type=_positive(int), help="steps per env per iteration (32)")
     p.add_argument("--lr", type=_positive(float), help="default 3e-4")
     p.add_argument("--hidden", type=_positive(int), help="default 128")
+    p.add_argument(
+        "--dt",
+        type=_positive(float),
+        help="control interval [s] (default 0.01), a whole number of the env's substeps "
+        "(the phalange's 5 ms, the finger's 1 ms)",
+    )
+    p.add_argument(
+        "--gamma",
+        type=float,
+        help="discount per control interval, default 0.99 (the same in seconds at --dt "
+        "0.002: 0.998)",
+    )
+    p.add_argument(
+        "--reward-scale",
+        type=_positive(float),
+        help="rewards x this / (10 dt) in PPO's losses, default 10 (tip errors in mm); "
+        "the finger's errors in deg want ~0.05",
+    )
     p.add_argument("--seed", type=_seed, default=0)
     p.add_argument("--checkpoint-every", type=_positive(int), metavar="ITERS", help="default 50")
     p.add_argument("--eval-episodes", type=int, help="default 16; 0: skip the final evaluation")

@@ -1076,3 +1076,29 @@ def test_pd_cns_on_a_drawn_plant_starts_at_the_pretension(track):
     a, _ = jax.jit(cns.act)(None, cns.init(params), None, s, params)
     f_pt = float(params.physics.controller.pretension)
     np.testing.assert_allclose(np.asarray(a) * float(params.f_max), f_pt, rtol=0.01)
+
+
+def test_at_interval_keeps_the_substeps_and_jacobians(track):
+    """`at_interval(dt)` (`jaxphal train --dt`): a PhalangeTrack at 20 ms takes the
+    default's 5 ms substeps with a Jacobian every 10 ms, so one 20 ms interval moves the
+    plant as two 10 ms intervals do; a finger at 2 ms keeps its 1 ms substeps, each with
+    its Jacobian; an interval that is not a whole number of substeps is refused."""
+    assert envs.PhalangeTrack.at_interval(0.01) == track
+    coarse = envs.PhalangeTrack.at_interval(0.02)
+    assert (coarse.n_sub, coarse.n_jac) == (4, 2)
+    fine = envs.FingerPose.at_interval(0.002)
+    assert (fine.n_sub, fine.n_jac) == (2, 2)
+    for bad in (0.003, 0.0, -0.01, math.nan, math.inf):
+        with pytest.raises(ValueError, match="^dt: must be a whole multiple of Phal.*5 ms"):
+            envs.PhalangeTrack.at_interval(bad)
+    params = track.default_params
+    f_cf = params.a0 * params.f_max * jnp.array([1.5, 0.5, 1.5, 0.5])  # moves the plant
+    step = jax.jit(phys.advance, static_argnums=(3, 4, 5))
+    once = step(params.plant0, f_cf, params.physics, 0.02, coarse.n_sub, coarse.n_jac)
+    twice = params.plant0
+    for _ in range(2):
+        twice = step(twice, f_cf, params.physics, 0.01, track.n_sub, track.n_jac)
+    moved = jnp.max(jnp.abs(once.real.r_c - params.plant0.real.r_c))
+    assert moved > 1e-6  # [m]
+    for a, b in zip(jax.tree.leaves(once), jax.tree.leaves(twice)):
+        np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-15)

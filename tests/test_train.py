@@ -148,6 +148,7 @@ def _cli(*args):
         ("env", "Nope", "env: expected one of FingerPose, "),
         ("total_steps", 100, "total_steps: must be >= num_envs x rollout = 4096, got 100"),
         ("minibatches", 3, "num_envs x rollout: must be divisible by minibatches = 3"),
+        ("dt", 0.0025, "dt: must be a whole multiple of PhalangeTrack's 5 ms substep"),
     ],
 )
 def test_training_configs_refuse_bad_values_in_one_line(field, value, message):
@@ -178,6 +179,9 @@ def test_cli_help(command):
         (("evaluate", "--checkpoint", "no/such.eqx"), "not found"),
         (("evaluate", "--env", "PhalangeReach", "--episodes", "0"), "--episodes: must be > 0"),
         (("evaluate",), "--env: required"),
+        (("train", "--out", "x", "--dt", "0.003"), "--dt: must be a whole multiple of Phal"),
+        (("train", "--out", "x", "--gamma", "1"), "--gamma: must be in (0, 1), got 1.0"),
+        (("train", "--out", "x", "--reward-scale", "0"), "--reward-scale: must be > 0"),
     ],
 )
 def test_cli_bad_input_one_line(args, message):
@@ -271,6 +275,11 @@ def test_evaluate_refuses_checkpoints_of_different_envs(short_run, tmp_path):
     r = _cli("evaluate", "--checkpoint", str(out / "checkpoint.eqx"), "--env", "PhalangeReach")
     assert r.returncode == 2 and "Traceback" not in r.stderr
     assert r.stderr.strip().endswith("trained on PhalangeTrack, got 'PhalangeReach'"), r.stderr
+    meta["ppo"].update(env="PhalangeTrack", dt=0.02)  # the same env at another interval
+    other.with_suffix(".json").write_text(json.dumps(meta))
+    r = _cli("evaluate", "--checkpoint", str(out / "checkpoint.eqx"), str(other))
+    assert r.returncode == 2 and "Traceback" not in r.stderr
+    assert "trained at different control intervals [0.02, None]" in r.stderr, r.stderr
 
 
 @pytest.mark.slow  # CI time: the short PPO run (or two rollouts) costs minutes

@@ -83,9 +83,12 @@ class PPOConfig:
     seed: int = 0
     select_every: int = 25  # iterations between scorings for best.eqx (0: keep the last)
     select_episodes: int = 16
+    dt: float | None = None  # [s] control interval (`PhalangeEnv.at_interval`); None: 10 ms
 
     def __post_init__(self):
         check_fields(self, _PPO_RULES)
+        if self.dt is not None:
+            envs.ENVS[self.env].at_interval(self.dt)  # a ValueError naming dt
         batch = self.num_envs * self.rollout
         if self.total_steps < batch:
             raise ValueError(
@@ -124,8 +127,7 @@ class Carry(eqx.Module):
 def make(cfg: PPOConfig, env=None, params=None):
     """(init, iteration) for `cfg`: init(key) -> (model, opt_state, carry);
     iteration(model, opt_state, carry, key) -> (..., stats), jitted."""
-    env = envs.ENVS[cfg.env]() if env is None else env
-    params = env.default_params if params is None else params
+    env, params = interval_env(cfg.env, cfg.dt, env, params)
     acfg = _agent.AgentConfig(obs_size=env.obs_size, num_actions=env.num_actions, hidden=cfg.hidden)
     opt = optimiser(cfg)
     scale = cfg.reward_scale / (10.0 * params.dt)
@@ -369,6 +371,16 @@ def train(
         history, out / "learning_curve.png", title=f"PPO on {cfg.env}", baselines=baselines
     )
     return result
+
+
+def interval_env(task: str, dt: float | None, env=None, params=None):
+    """(env, params) of `task` at the control interval `dt` [s] (None: the default),
+    each made only where not given."""
+    if env is None:
+        env = envs.ENVS[task]() if dt is None else envs.ENVS[task].at_interval(dt)
+    if params is None:
+        params = env.default_params if dt is None else env.make_params(dt=dt)
+    return env, params
 
 
 def discounted_reward(env, params, gamma: float, reward, terminated, info):
