@@ -100,6 +100,9 @@ def test_resume_continues(short_run, tmp_path):
             progress=False,
             eval_episodes=0,
         )
+    meta = json.loads((tmp_path / "checkpoint.json").read_text())
+    del meta["ppo"]["dt"]  # as written before PPOConfig had the field: its default holds
+    (tmp_path / "checkpoint.json").write_text(json.dumps(meta))
     res = ppo.train(cfg, tmp_path, resume=True, progress=False, eval_episodes=0)
     assert len(res["history"]) == cfg.iterations  # nothing left to run: same history back
     # Without best.eqx the resumed run's best is its restored model, not a fresh one.

@@ -296,7 +296,8 @@ def train(
         if not ckpt.exists():
             raise FileNotFoundError(f"{ckpt}: no checkpoint to resume from")
         model, meta = _agent.load(ckpt)
-        if meta["ppo"] != dataclasses.asdict(cfg):
+        defaults = {f.name: f.default for f in dataclasses.fields(PPOConfig)}
+        if {**defaults, **meta["ppo"]} != dataclasses.asdict(cfg):  # fields added since
             raise ValueError(f"{ckpt}: trained with different settings; resume with the same ones")
         opt_state = _agent.load_tree(out / "optimizer.eqx", opt_state)
         start, history = meta["iteration"], meta["history"]
