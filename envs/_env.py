@@ -323,6 +323,9 @@ def _hold_fn(dt: float, seconds: float):
     return jax.jit(run)
 
 
+MAX_SUBSTEPS = 10_000  # per control interval (`PhalangeEnv.at_interval`)
+
+
 @dataclasses.dataclass(frozen=True)
 class PhalangeEnv:
     """Base class: the plant, observation, reward and termination shared by the tasks.
@@ -350,22 +353,27 @@ class PhalangeEnv:
             raise ValueError(f"n_jac: must divide n_sub = {self.n_sub}, got {self.n_jac}")
 
     @classmethod
+    def default_dt(cls) -> float:
+        """The control interval [s] of `default_params`."""
+        return {**_DEFAULTS, **cls.defaults}["dt"]
+
+    @classmethod
     def at_interval(cls, dt: float, **static):
         """The env for a control interval of `dt` [s] (give it `make_params(dt=dt)`) with
-        the substeps and Jacobians of the default interval (`n_sub` and `n_jac` of
-        `cls(**static)` over its default dt): n_sub = dt / substep, which must be a whole
-        number, and n_jac the fewest divisors of n_sub that form a Jacobian as often."""
+        the substeps of the default interval (`n_sub` of `cls(**static)` over
+        `default_dt`) and a Jacobian at least as often: n_sub = dt / substep, a whole
+        number up to `MAX_SUBSTEPS`, and n_jac the fewest divisors of n_sub that do it."""
         base = cls(**static)
-        dt0 = {**_DEFAULTS, **cls.defaults}["dt"]
-        ratio = float(dt) / dt0
+        ratio = float(dt) / cls.default_dt()
         n_sub = round(ratio * base.n_sub) if math.isfinite(ratio) else 0
-        if not (n_sub >= 1 and abs(ratio * base.n_sub - n_sub) < 1e-9):
-            substep = 1e3 * dt0 / base.n_sub
+        if not (1 <= n_sub <= MAX_SUBSTEPS and abs(ratio * base.n_sub - n_sub) < 1e-9):
+            substep = 1e3 * cls.default_dt() / base.n_sub
             raise ValueError(
-                f"dt: must be a whole multiple of {cls.name}'s {substep:g} ms substep, got {dt!r}"
+                f"dt: must be a whole multiple of {cls.name}'s {substep:g} ms substep, at "
+                f"most {MAX_SUBSTEPS} of them, got {dt!r}"
             )
         need = ratio * base.n_jac - 1e-9
-        n_jac = min(d for d in range(1, n_sub + 1) if n_sub % d == 0 and d >= need)
+        n_jac = next(d for d in range(1, n_sub + 1) if n_sub % d == 0 and d >= need)
         return dataclasses.replace(base, n_sub=n_sub, n_jac=n_jac)
 
     # ------------------------------------------------------------------ params

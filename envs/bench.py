@@ -215,8 +215,9 @@ def _peer_rows(peers: list[dict], ours: dict) -> dict:
     }
     print(
         f"in simulated time, against {PEER[0]} (MyoSuite {peers[0]['versions']['myosuite']}): "
-        f"one env {ratios['one env']:.2f}x, at MyoSuite's {dt * 1e3:g} ms control "
-        f"{ratios['one env, 20 ms control']:.2f}x (target >= {PEER_TARGETS['one env']:g}x), "
+        f"one env {ratios['one env']:.2f}x at jaxphal's control interval, "
+        f"{ratios['one env, 20 ms control']:.2f}x at MyoSuite's {PEER_DT * 1e3:g} ms "
+        f"(target >= {PEER_TARGETS['one env']:g}x), "
         f"JAX-native batch vs MyoSuite's best vector env {ratios['batch']:.2f}x "
         f"(target >= {PEER_TARGETS['batch']:g}x)"
     )

@@ -569,7 +569,7 @@ def _train_sb3(args, out: Path) -> int:
     """`jaxphal train --algo sb3`: SB3's PPO with its defaults (`jaxphal.train.sb3`)."""
     from .train import sb3
 
-    given = [k for k in (*PPO_OPTIONS, "resume") if getattr(args, k) not in (None, False)]
+    given = [k for k in PPO_OPTIONS if getattr(args, k) is not None] + ["resume"] * args.resume
     if given:
         raise CLIError(
             f"--{given[0].replace('_', '-')}: an option of --algo ppo; "
@@ -965,8 +965,9 @@ def build_parser() -> argparse.ArgumentParser:
         help="score a trained agent next to the baseline policies",
         description="Run the agents (mean action; one per checkpoint), the paper's PD CNS, "
         "zero, random and pre-tension policies on the same fixed episodes of the checkpoints' "
-        "env; print the table: mean and 95 % stratified bootstrap interval (seeds, then "
-        "episodes) of return and errors, fraction terminated, training time and env steps.",
+        "env, at their control interval; print the table: mean and 95 % stratified "
+        "bootstrap interval (seeds, then episodes) of return and errors, fraction "
+        "terminated, training time and env steps.",
     )
     p.add_argument(
         "--checkpoint",

@@ -272,7 +272,9 @@ def test_bench_env_ratios_against_the_peer_in_simulated_time(capsys):
     ours = dict(zip(bench.LABELS, ({"sim_per_wall": v} for v in (20.0, 200.0, 400.0, 40.0))))
     ratios = bench._peer_rows([peer, {**peer, "single": {"steps": 500, "seconds": 0.25}}], ours)
     assert ratios["ratios"] == {"one env": 0.25, "one env, 20 ms control": 0.5, "batch": 5.0}
-    assert "at MyoSuite's 20 ms control 0.50x" in capsys.readouterr().out
+    assert "one env 0.25x at jaxphal's control interval, 0.50x at MyoSuite's 20 ms" in (
+        capsys.readouterr().out
+    )
 
 
 def test_config_round_trip(tmp_path):

@@ -1088,9 +1088,14 @@ def test_at_interval_keeps_the_substeps_and_jacobians(track):
     assert (coarse.n_sub, coarse.n_jac) == (4, 2)
     fine = envs.FingerPose.at_interval(0.002)
     assert (fine.n_sub, fine.n_jac) == (2, 2)
-    for bad in (0.003, 0.0, -0.01, math.nan, math.inf):
+    for bad in (0.003, 0.0, -0.01, math.nan, math.inf, 1e6):
         with pytest.raises(ValueError, match="^dt: must be a whole multiple of Phal.*5 ms"):
             envs.PhalangeTrack.at_interval(bad)
+    from jaxphal.train import ppo
+
+    assert ppo.PPOConfig(dt=0.01).dt is None  # the default interval, said another way
+    env, params = ppo.interval_env("PhalangeTrack", 0.02)  # what training runs
+    assert env == coarse and float(params.dt) == 0.02
     params = track.default_params
     f_cf = params.a0 * params.f_max * jnp.array([1.5, 0.5, 1.5, 0.5])  # moves the plant
     step = jax.jit(phys.advance, static_argnums=(3, 4, 5))

@@ -103,6 +103,14 @@ def test_resume_continues(short_run, tmp_path):
     meta = json.loads((tmp_path / "checkpoint.json").read_text())
     del meta["ppo"]["dt"]  # as written before PPOConfig had the field: its default holds
     (tmp_path / "checkpoint.json").write_text(json.dumps(meta))
+    with pytest.raises(ValueError, match="different settings"):  # and only the default
+        ppo.train(
+            ppo.PPOConfig(**{**ppo.dataclasses.asdict(cfg), "dt": 0.02}),
+            tmp_path,
+            resume=True,
+            progress=False,
+            eval_episodes=0,
+        )
     res = ppo.train(cfg, tmp_path, resume=True, progress=False, eval_episodes=0)
     assert len(res["history"]) == cfg.iterations  # nothing left to run: same history back
     # Without best.eqx the resumed run's best is its restored model, not a fresh one.
@@ -315,9 +323,10 @@ def test_scores_stack_one_row_per_seed():
 def test_sb3_options_and_missing_sb3_are_one_line_errors(tmp_path):
     """--algo sb3 refuses jaxphal-PPO options, and names the extra when SB3 is missing
     (a stub package that fails to import stands in for an environment without it)."""
-    r = _cli("train", "--algo", "sb3", "--out", str(tmp_path / "a"), "--num-envs", "8")
-    assert r.returncode == 2 and "Traceback" not in r.stderr
-    assert "--num-envs: an option of --algo ppo" in r.stderr, r.stderr
+    for option, value in (("--num-envs", "8"), ("--gamma", "0")):  # a 0 is given too
+        r = _cli("train", "--algo", "sb3", "--out", str(tmp_path / "a"), option, value)
+        assert r.returncode == 2 and "Traceback" not in r.stderr
+        assert f"{option}: an option of --algo ppo" in r.stderr, r.stderr
     stub = tmp_path / "stub" / "stable_baselines3"
     stub.mkdir(parents=True)
     (stub / "__init__.py").write_text("raise ImportError('no stable_baselines3 here')\n")

@@ -3,7 +3,8 @@
     jaxphal evaluate --checkpoint runs/track-s*/best.eqx --episodes 64
 
 Every policy runs the same episodes (the same reset keys, so the same tasks) of the
-checkpoints' env with its default params: the trained PPO agents (mean action; one per
+checkpoints' env with its default params at the checkpoints' control interval
+(`PPOConfig.dt`): the trained PPO agents (mean action; one per
 training seed), the paper's PD CNS (`envs.policies.pd_cns`, gains of the env's physics
 config), zero, uniform random, and holding the pre-tension. For each policy: the mean
 return and error (over seeds and episodes) with a 95 % stratified bootstrap interval

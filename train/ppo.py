@@ -89,6 +89,8 @@ class PPOConfig:
         check_fields(self, _PPO_RULES)
         if self.dt is not None:
             envs.ENVS[self.env].at_interval(self.dt)  # a ValueError naming dt
+            if self.dt == envs.ENVS[self.env].default_dt():  # the default, one way to say it
+                object.__setattr__(self, "dt", None)
         batch = self.num_envs * self.rollout
         if self.total_steps < batch:
             raise ValueError(
