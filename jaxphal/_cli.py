@@ -495,6 +495,7 @@ PPO_OPTIONS = dict(
     gamma=0.99,
     reward_scale=10.0,
     checkpoint_every=50,
+    select_every=25,
     eval_episodes=16,
 )
 
@@ -536,6 +537,7 @@ def cmd_train(args) -> int:
             dt=args.dt,
             gamma=args.gamma,
             reward_scale=args.reward_scale,
+            select_every=args.select_every,
         )
     except ValueError as e:  # "field: rule", the field an option here
         field, rule = str(e).split(":", 1)
@@ -955,6 +957,14 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--seed", type=_seed, default=0)
     p.add_argument("--checkpoint-every", type=_positive(int), metavar="ITERS", help="default 50")
+    p.add_argument(
+        "--select-every",
+        type=int,
+        metavar="ITERS",
+        help="iterations between scorings of the mean-action policy on 16 fixed episodes "
+        "for best.eqx, default 25 (0: best.eqx is the last); on the finger at --dt 0.002 "
+        "a scoring costs about 25 iterations' training",
+    )
     p.add_argument("--eval-episodes", type=int, help="default 16; 0: skip the final evaluation")
     p.add_argument("--resume", action="store_true", help="continue from DIR/checkpoint.eqx")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")

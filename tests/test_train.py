@@ -193,6 +193,7 @@ def test_cli_help(command):
         (("train", "--out", "x", "--dt", "0.003"), "--dt: must be a whole multiple of Phal"),
         (("train", "--out", "x", "--gamma", "1"), "--gamma: must be in (0, 1), got 1.0"),
         (("train", "--out", "x", "--reward-scale", "0"), "--reward-scale: must be > 0"),
+        (("train", "--out", "x", "--select-every", "-1"), "--select-every: must be >= 0"),
     ],
 )
 def test_cli_bad_input_one_line(args, message):
