@@ -963,7 +963,7 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="ITERS",
         help="iterations between scorings of the mean-action policy on 16 fixed episodes "
         "for best.eqx, default 25 (0: best.eqx is the last); on the finger at --dt 0.002 "
-        "a scoring costs about 25 iterations' training",
+        "a scoring cost as much as 16-24 iterations of training",
     )
     p.add_argument("--eval-episodes", type=int, help="default 16; 0: skip the final evaluation")
     p.add_argument("--resume", action="store_true", help="continue from DIR/checkpoint.eqx")
