@@ -84,6 +84,23 @@ def test_best_policy_is_kept(short_run):
     np.testing.assert_allclose(float(np.mean(again)), max(scored), rtol=1e-9)
 
 
+@pytest.mark.slow  # CI time: compiling PPO's iteration costs a minute or two
+def test_select_every_zero_keeps_the_last_model(tmp_path):
+    """`jaxphal train --select-every 0` scores nothing and writes the last model as
+    best.eqx, the file `jaxphal evaluate` is pointed at."""
+    r = _cli(
+        *("train", "--env", "PhalangeReach", "--out", str(tmp_path), "--steps", "512"),
+        *("--num-envs", "16", "--rollout", "16", "--select-every", "0", "--eval-episodes", "0"),
+    )
+    assert r.returncode == 0, r.stderr
+    best, meta = _agent.load(tmp_path / "best.eqx")
+    last, _ = _agent.load(tmp_path / "checkpoint.eqx")
+    assert meta["ppo"]["select_every"] == 0 and meta["iteration"] == 2
+    leaves = zip(jax.tree_util.tree_leaves(best), jax.tree_util.tree_leaves(last), strict=True)
+    assert all(np.array_equal(a, b) for a, b in leaves)
+    assert all(np.isnan(h["select_return"]) for h in meta["history"])
+
+
 @pytest.mark.slow  # CI time: the short PPO run (or two rollouts) costs minutes
 def test_resume_continues(short_run, tmp_path):
     """--resume restores weights, optimiser and iteration count and runs the rest."""

@@ -357,8 +357,9 @@ def train(
     _write_metrics(out, history)
     from .evaluate import evaluate, learning_curve, print_table
 
-    if not cfg.select_every:
+    if not cfg.select_every:  # best.eqx is the last model
         best = model
+        _agent.save(best_path, model, {**meta(cfg.iterations), "select_return": float("nan")})
     result = {"history": history, "model": model, "best": best}
     baselines = {}
     if eval_episodes > 0:
