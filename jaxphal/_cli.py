@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import dataclasses
 import json
 import os
 import sys
@@ -497,6 +498,7 @@ PPO_OPTIONS = dict(
     checkpoint_every=50,
     select_every=25,
     eval_episodes=16,
+    init=None,
 )
 
 
@@ -538,6 +540,7 @@ def cmd_train(args) -> int:
             gamma=args.gamma,
             reward_scale=args.reward_scale,
             select_every=args.select_every,
+            init=args.init,
         )
     except ValueError as e:  # "field: rule", the field an option here
         field, rule = str(e).split(":", 1)
@@ -554,6 +557,9 @@ def cmd_train(args) -> int:
             eval_episodes=args.eval_episodes,
         )
     except (FileNotFoundError, ValueError) as e:
+        field, _, rule = str(e).partition(":")  # a PPOConfig field's error names its option
+        if field in {f.name for f in dataclasses.fields(ppo.PPOConfig)}:
+            raise CLIError(f"--{field.replace('_', '-')}:{rule}") from None
         raise CLIError(str(e)) from None
     print(
         json.dumps(
@@ -966,6 +972,13 @@ def build_parser() -> argparse.ArgumentParser:
         "a scoring cost as much as 16-24 iterations of training",
     )
     p.add_argument("--eval-episodes", type=int, help="default 16; 0: skip the final evaluation")
+    p.add_argument(
+        "--init",
+        metavar="FILE",
+        help="start from this checkpoint's weights and observation normaliser (a "
+        "checkpoint.eqx or best.eqx of an env with the same observation and action sizes, "
+        "e.g. FingerTrack from FingerPose) instead of a fresh network",
+    )
     p.add_argument("--resume", action="store_true", help="continue from DIR/checkpoint.eqx")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_train)

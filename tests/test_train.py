@@ -140,6 +140,37 @@ def test_resume_continues(short_run, tmp_path):
     assert all(same)
 
 
+@pytest.mark.slow  # CI time: the short PPO run (or two rollouts) costs minutes
+def test_init_starts_from_the_checkpoint(short_run, tmp_path):
+    """`init` starts a run from a checkpoint's network and normaliser: after one
+    iteration at a learning rate too small to move a float32 weight, the weights are
+    the checkpoint's and the normaliser has counted one more batch on top of its own."""
+    cfg, out, _ = short_run
+    start, _ = _agent.load(out / "checkpoint.eqx")
+    one = ppo.PPOConfig(
+        env=cfg.env, total_steps=64 * 32, num_envs=64, rollout=32, lr=1e-12, select_every=0,
+        init=str(out / "checkpoint.eqx"),
+    )  # fmt: skip
+    res = ppo.train(one, tmp_path, progress=False, eval_episodes=0)
+    nets = lambda m: jax.tree_util.tree_leaves((m.actor, m.critic, m.log_std))  # noqa: E731
+    assert all(
+        np.allclose(a, b, rtol=0, atol=1e-7) for a, b in zip(nets(res["model"]), nets(start))
+    )
+    assert float(res["model"].norm.count) == pytest.approx(float(start.norm.count) + 64 * 32)
+    assert _agent.load(tmp_path / "best.eqx")[1]["ppo"]["init"] == one.init
+
+
+def test_init_refuses_a_checkpoint_of_another_shape(tmp_path):
+    """A checkpoint whose network does not fit the env is a one-line error naming init."""
+    acfg = _agent.AgentConfig(obs_size=3, num_actions=2)
+    path = tmp_path / "other.eqx"
+    _agent.save(path, _agent.ActorCritic(acfg, jax.random.PRNGKey(0)), {"agent": acfg.__dict__})
+    cfg = ppo.PPOConfig(env="PhalangeReach", init=str(path))
+    with pytest.raises(ValueError, match=r"^init: .*other.eqx: its agent has obs_size 3 \(this"):
+        ppo.train(cfg, tmp_path / "run", progress=False, eval_episodes=0)
+    assert not (tmp_path / "run").exists()  # refused before anything was written
+
+
 @pytest.mark.slow
 def test_trained_policy_beats_zero_and_random(short_run):
     _, _, result = short_run
@@ -211,6 +242,7 @@ def test_cli_help(command):
         (("train", "--out", "x", "--gamma", "1"), "--gamma: must be in (0, 1), got 1.0"),
         (("train", "--out", "x", "--reward-scale", "0"), "--reward-scale: must be > 0"),
         (("train", "--out", "x", "--select-every", "-1"), "--select-every: must be >= 0"),
+        (("train", "--out", "x", "--init", "no/such.eqx"), "--init: no/such.eqx: not a check"),
     ],
 )
 def test_cli_bad_input_one_line(args, message):

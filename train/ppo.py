@@ -18,6 +18,11 @@ PPO's return has setbacks (an exploratory episode that terminates), so every
 `select_every` iterations the mean-action policy is scored on `select_episodes` fixed
 episodes (seed + 1, not the final evaluation's seed 0) and the best so far is kept in
 best.eqx/.json; the final evaluation scores that one.
+
+`init` starts a run from another run's checkpoint instead of a fresh network (a warm
+start: its weights, log std and observation normaliser; a fresh optimiser and
+learning-rate schedule), for a task with the same observation and action sizes, e.g.
+FingerTrack from FingerPose.
 """
 
 from __future__ import annotations
@@ -84,6 +89,7 @@ class PPOConfig:
     select_every: int = 25  # iterations between scorings for best.eqx (0: keep the last)
     select_episodes: int = 16
     dt: float | None = None  # [s] control interval (`PhalangeEnv.at_interval`); None: 10 ms
+    init: str | None = None  # a checkpoint whose weights and normaliser start the run
 
     def __post_init__(self):
         check_fields(self, _PPO_RULES)
@@ -278,9 +284,12 @@ def train(
     from tqdm.auto import tqdm
 
     env, params, acfg, init, iteration = make(cfg)
+    start_model = None if resume or cfg.init is None else warm_start(cfg.init, acfg)
     key = jax.random.PRNGKey(cfg.seed)
     k_init, key = jax.random.split(key)
     model, opt_state, carry = init(k_init)
+    if start_model is not None:
+        model = start_model
     history, start = [], 0
     ckpt, best_path = out / "checkpoint.eqx", out / "best.eqx"
     best_return = -float("inf")
@@ -375,6 +384,21 @@ def train(
         history, out / "learning_curve.png", title=f"PPO on {cfg.env}", baselines=baselines
     )
     return result
+
+
+def warm_start(path: str, acfg: _agent.AgentConfig) -> _agent.ActorCritic:
+    """The model of checkpoint `path` (weights, log std and observation normaliser) to
+    start a run from, e.g. FingerTrack from FingerPose; its agent must be `acfg` (the
+    same observation and action sizes and hidden width). ValueErrors name `init`."""
+    try:
+        model, meta = _agent.load(path)
+    except (OSError, ValueError, KeyError, TypeError) as e:
+        raise ValueError(f"init: {path}: not a checkpoint of jaxphal train ({e})") from None
+    want = dataclasses.asdict(acfg)
+    if diff := {k: v for k, v in meta["agent"].items() if want.get(k) != v}:
+        got = ", ".join(f"{k} {v} (this run: {want.get(k)})" for k, v in diff.items())
+        raise ValueError(f"init: {path}: its agent has {got}")
+    return model
 
 
 def interval_env(task: str, dt: float | None, env=None, params=None):
