@@ -597,7 +597,7 @@ def cmd_evaluate(args) -> int:
     from .files import write_json
     from .train import _agent
     from .train.evaluate import evaluate, learning_curve, print_table
-    from .train.ppo import interval_env
+    from .train.ppo import interval_env, run_cost
 
     if args.episodes <= 0:
         raise CLIError(f"--episodes: must be > 0, got {args.episodes}")
@@ -619,7 +619,7 @@ def cmd_evaluate(args) -> int:
                 run = path.with_name("checkpoint.json")  # the whole run (best.json: to its best)
                 run = json.loads(run.read_text()) if run.is_file() else meta
             env_name = meta["sb3" if sb3 else "ppo"]["env"]
-            trained = {k: run["history"][-1][k] for k in ("wall_s", "env_steps")}
+            trained = run_cost(run)  # with a warm start's (train --init)
         except Exception as e:  # noqa: BLE001  (a corrupt or foreign file, SB3 missing)
             raise CLIError(f"--checkpoint: {path}: cannot load ({type(e).__name__}: {e})") from None
         first = first or (path, env_name)

@@ -152,12 +152,19 @@ def test_init_starts_from_the_checkpoint(short_run, tmp_path):
         init=str(out / "checkpoint.eqx"),
     )  # fmt: skip
     res = ppo.train(one, tmp_path, progress=False, eval_episodes=0)
-    nets = lambda m: jax.tree_util.tree_leaves((m.actor, m.critic, m.log_std))  # noqa: E731
+    nets = lambda m: jax.tree_util.tree_leaves(
+        eqx.filter((m.actor, m.critic, m.log_std), eqx.is_array)
+    )  # noqa: E731
     assert all(
         np.allclose(a, b, rtol=0, atol=1e-7) for a, b in zip(nets(res["model"]), nets(start))
     )
     assert float(res["model"].norm.count) == pytest.approx(float(start.norm.count) + 64 * 32)
-    assert _agent.load(tmp_path / "best.eqx")[1]["ppo"]["init"] == one.init
+    meta = _agent.load(tmp_path / "best.eqx")[1]
+    assert meta["ppo"]["init"] == one.init
+    # Its training cost counts the run it started from (the short run's whole history).
+    before, own = short_run[2]["history"][-1], res["history"][-1]
+    assert meta["init_cost"] == {k: before[k] for k in ("wall_s", "env_steps")}
+    assert ppo.run_cost(meta)["env_steps"] == before["env_steps"] + own["env_steps"]
 
 
 def test_init_refuses_a_checkpoint_of_another_shape(tmp_path):

@@ -28,6 +28,7 @@ FingerTrack from FingerPose.
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
 import time
 from pathlib import Path
@@ -43,6 +44,7 @@ from jaxphal.files import clear_outputs, csv_text, write_atomic, write_json
 
 from . import _agent
 
+_COST = ("wall_s", "env_steps")  # a run's training cost, in its history
 _COUNTS = ("total_steps", "num_envs", "rollout", "epochs", "minibatches", "hidden")
 _PPO_RULES = {  # PPOConfig field: (test, rule)
     **dict.fromkeys((*_COUNTS, "select_episodes"), (lambda v: v >= 1, ">= 1")),
@@ -284,12 +286,13 @@ def train(
     from tqdm.auto import tqdm
 
     env, params, acfg, init, iteration = make(cfg)
-    start_model = None if resume or cfg.init is None else warm_start(cfg.init, acfg)
+    warm = None if resume or cfg.init is None else warm_start(cfg.init, acfg)
     key = jax.random.PRNGKey(cfg.seed)
     k_init, key = jax.random.split(key)
     model, opt_state, carry = init(k_init)
-    if start_model is not None:
-        model = start_model
+    init_cost = {}  # the warm start's training, which the run's cost includes
+    if warm is not None:
+        model, init_cost = warm
     history, start = [], 0
     ckpt, best_path = out / "checkpoint.eqx", out / "best.eqx"
     best_return = -float("inf")
@@ -312,6 +315,7 @@ def train(
             raise ValueError(f"{ckpt}: trained with different settings; resume with the same ones")
         opt_state = _agent.load_tree(out / "optimizer.eqx", opt_state)
         start, history = meta["iteration"], meta["history"]
+        init_cost = meta.get("init_cost", {})
     best = model  # until a scoring beats -inf (or best.eqx of the resumed run)
     if resume and best_path.exists():
         best, best_meta = _agent.load(best_path)
@@ -332,6 +336,7 @@ def train(
             "agent": dataclasses.asdict(acfg),
             "iteration": i,
             "history": history,
+            **({"init_cost": init_cost} if init_cost else {}),
         }
 
     offset = history[-1]["wall_s"] if history and start else 0.0  # time before a resume
@@ -372,7 +377,7 @@ def train(
     result = {"history": history, "model": model, "best": best}
     baselines = {}
     if eval_episodes > 0:
-        cost = {"wall_s": [history[-1]["wall_s"]], "env_steps": [history[-1]["env_steps"]]}
+        cost = {k: [v] for k, v in run_cost(meta(cfg.iterations)).items()}
         rows = evaluate(
             env, params, {"ppo": _agent.as_policy(best)}, eval_episodes, training={"ppo": cost}
         )
@@ -386,19 +391,30 @@ def train(
     return result
 
 
-def warm_start(path: str, acfg: _agent.AgentConfig) -> _agent.ActorCritic:
+def warm_start(path: str, acfg: _agent.AgentConfig) -> tuple[_agent.ActorCritic, dict]:
     """The model of checkpoint `path` (weights, log std and observation normaliser) to
-    start a run from, e.g. FingerTrack from FingerPose; its agent must be `acfg` (the
-    same observation and action sizes and hidden width). ValueErrors name `init`."""
+    start a run from, e.g. FingerTrack from FingerPose, and what training it cost
+    ({"wall_s", "env_steps"}: its whole run, from the checkpoint.json beside it when
+    there is one, and that run's own warm start). Its agent must be `acfg` (the same
+    observation and action sizes and hidden width). ValueErrors name `init`."""
     try:
         model, meta = _agent.load(path)
-    except (OSError, ValueError, KeyError, TypeError) as e:
+        run = Path(path).with_name("checkpoint.json")
+        run = json.loads(run.read_text()) if run.is_file() else meta
+        cost = run_cost(run)
+    except (OSError, ValueError, KeyError, TypeError, IndexError) as e:
         raise ValueError(f"init: {path}: not a checkpoint of jaxphal train ({e})") from None
     want = dataclasses.asdict(acfg)
     if diff := {k: v for k, v in meta["agent"].items() if want.get(k) != v}:
         got = ", ".join(f"{k} {v} (this run: {want.get(k)})" for k, v in diff.items())
         raise ValueError(f"init: {path}: its agent has {got}")
-    return model
+    return model, cost
+
+
+def run_cost(meta: dict) -> dict:
+    """{"wall_s", "env_steps"} a run's checkpoint metadata says its training cost: its
+    history to its last row, and the training of the run it was warm-started from."""
+    return {k: meta["history"][-1][k] + meta.get("init_cost", {}).get(k, 0) for k in _COST}
 
 
 def interval_env(task: str, dt: float | None, env=None, params=None):
