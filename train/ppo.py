@@ -399,16 +399,17 @@ def warm_start(path: str, acfg: _agent.AgentConfig) -> tuple[_agent.ActorCritic,
     observation and action sizes and hidden width). ValueErrors name `init`."""
     try:
         model, meta = _agent.load(path)
-        run = Path(path).with_name("checkpoint.json")
-        run = json.loads(run.read_text()) if run.is_file() else meta
-        cost = run_cost(run)
-    except (OSError, ValueError, KeyError, TypeError, IndexError) as e:
+    except (OSError, ValueError, KeyError, TypeError) as e:
         raise ValueError(f"init: {path}: not a checkpoint of jaxphal train ({e})") from None
     want = dataclasses.asdict(acfg)
     if diff := {k: v for k, v in meta["agent"].items() if want.get(k) != v}:
         got = ", ".join(f"{k} {v} (this run: {want.get(k)})" for k, v in diff.items())
         raise ValueError(f"init: {path}: its agent has {got}")
-    return model, cost
+    run = Path(path).with_name("checkpoint.json")
+    try:
+        return model, run_cost(json.loads(run.read_text()) if run.is_file() else meta)
+    except (ValueError, KeyError, IndexError) as e:
+        raise ValueError(f"init: {path}: no training history ({e!r})") from None
 
 
 def run_cost(meta: dict) -> dict:
