@@ -4,8 +4,10 @@ bad input in one line. (The short run and what uses it are in the slow suite: CI
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
+from pathlib import Path
 
 import equinox as eqx
 import jax
@@ -17,7 +19,7 @@ from jaxphal.envs import policies
 from jaxphal.train import _agent, ppo
 from jaxphal.train.evaluate import bootstrap_ci, evaluate, scores
 
-ROOT = __import__("pathlib").Path(__file__).resolve().parent.parent
+ROOT = Path(__file__).resolve().parent.parent
 
 
 @pytest.fixture(scope="module")
@@ -193,13 +195,13 @@ def test_trained_policy_beats_zero_and_random(short_run):
     assert rows["ppo"]["return_mean"] > 0.5 * rows["random"]["return_mean"]
 
 
-def _cli(*args):
+def _cli(*args, timeout=300):
     return subprocess.run(
         [sys.executable, "-m", "jaxphal", *args],
         cwd=ROOT,
         capture_output=True,
         text=True,
-        timeout=300,
+        timeout=timeout,
     )
 
 
@@ -275,6 +277,31 @@ def test_shipped_training_run_beats_the_pd_cns(tmp_path, task):
     else:
         assert rows["ppo"]["terminated_mean"] <= 0.05
         assert rows["ppo"]["return_mean"] > rows["pretension"]["return_mean"] / 4, rows
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("task", ["FingerPose", "FingerReach", "FingerTrack"])
+def test_ppo_beats_the_pd_cns_and_zero_on_each_finger_task(tmp_path, task):
+    """docs/rl.md's finger claim: over at least 5 training seeds, each scored on the 64
+    fixed episodes by `jaxphal evaluate`, PPO's mean return is above the PD CNS's and the
+    zero policy's. The runs are trained beforehand (docs/rl.md, Finger baselines):
+    $JAXPHAL_FINGER_RUNS/<task>/seed<K>/best.eqx."""
+    runs = os.environ.get("JAXPHAL_FINGER_RUNS")
+    if not runs:
+        pytest.skip(
+            "needs the finger runs of docs/rl.md (~1 core-hour per seed and task): "
+            "set JAXPHAL_FINGER_RUNS=DIR with DIR/<task>/seed<K>/best.eqx"
+        )
+    checkpoints = sorted(map(str, Path(runs, task).glob("seed*/best.eqx")))
+    assert len(checkpoints) >= 5, f"{task}: {len(checkpoints)} seeds in {runs}, want 5"
+    out = tmp_path / "eval.json"
+    r = _cli("evaluate", "--checkpoint", *checkpoints, "--episodes", "64", "--json", str(out),
+             timeout=3600)  # fmt: skip
+    assert r.returncode == 0, r.stderr
+    rows = json.loads(out.read_text())
+    assert rows["ppo"]["seeds"] == len(checkpoints) and rows["ppo"]["episodes"] == 64
+    assert rows["ppo"]["return_mean"] > rows["pd_cns"]["return_mean"], rows["pd_cns"]
+    assert rows["ppo"]["return_mean"] > rows["zero"]["return_mean"], rows["zero"]
 
 
 def test_terminating_never_beats_the_worst_continuation_in_ppo_returns():
