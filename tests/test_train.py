@@ -284,12 +284,12 @@ def test_shipped_training_run_beats_the_pd_cns(tmp_path, task):
 def test_ppo_beats_the_pd_cns_and_zero_on_each_finger_task(tmp_path, task):
     """docs/rl.md's finger claim: over at least 5 training seeds, each scored on the 64
     fixed episodes by `jaxphal evaluate`, PPO's mean return is above the PD CNS's and the
-    zero policy's. The runs are trained beforehand (docs/rl.md, Finger baselines):
-    $JAXPHAL_FINGER_RUNS/<task>/seed<K>/best.eqx."""
+    zero policy's. The runs, $JAXPHAL_FINGER_RUNS/<task>/seed<K>/best.eqx, are trained
+    beforehand (docs/rl.md, "The finger tasks over five seeds")."""
     runs = os.environ.get("JAXPHAL_FINGER_RUNS")
     if not runs:
         pytest.skip(
-            "needs the finger runs of docs/rl.md (~1 core-hour per seed and task): "
+            "needs the finger runs of docs/rl.md (~3 core-hours per seed): "
             "set JAXPHAL_FINGER_RUNS=DIR with DIR/<task>/seed<K>/best.eqx"
         )
     checkpoints = sorted(map(str, Path(runs, task).glob("seed*/best.eqx")))
