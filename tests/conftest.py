@@ -5,6 +5,7 @@ from __future__ import annotations
 import functools
 import os
 import pathlib
+import shutil
 import tempfile
 
 import diffrax as dfx
@@ -18,11 +19,19 @@ import jaxphal as jp
 jax.config.update("jax_enable_x64", True)
 # Compiled programs go to a cache of this test session's own, never the user's: made by
 # the xdist controller (or a lone process), shared by the workers, which inherit it.
+# The process that made it removes it at the end.
 _SESSION_CACHE = os.environ.get("JAXPHAL_TEST_SESSION_CACHE")
-if not _SESSION_CACHE or "PYTEST_XDIST_WORKER" not in os.environ:
+_OWN_CACHE = not _SESSION_CACHE or "PYTEST_XDIST_WORKER" not in os.environ
+if _OWN_CACHE:
     _SESSION_CACHE = tempfile.mkdtemp(prefix="jaxphal-test-cache-")
     os.environ["JAXPHAL_TEST_SESSION_CACHE"] = _SESSION_CACHE
 os.environ["JAXPHAL_CACHE_DIR"] = _SESSION_CACHE
+
+
+def pytest_unconfigure(config):
+    if _OWN_CACHE:
+        shutil.rmtree(_SESSION_CACHE, ignore_errors=True)
+
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 CONFIGS = ROOT / "configs"

@@ -205,7 +205,8 @@ def test_episode_length_is_horizon_over_dt(track):
         np.testing.assert_array_equal(steps[i], np.arange(1, n_max + 1))
         np.testing.assert_array_equal(t[i], np.arange(1, n_max + 1) * dt)
     # policies.rollout steps one horizon by default, round(horizon / dt): the same count.
-    for (dt, h), extra in [((3e-3, 1.0), 0), ((7e-3, 0.05), 5)]:
+    # (Both run 333 steps, one compiled program: 2.2975 / 7e-3 = 328.2, 5 steps past.)
+    for (dt, h), extra in [((3e-3, 1.0), 0), ((7e-3, 2.2975), 5)]:
         params = eqx.tree_at(lambda p: (p.dt, p.horizon), base, (jnp.asarray(dt), jnp.asarray(h)))
         n = round(h / dt)
         res = policies.rollout(
