@@ -499,6 +499,7 @@ PPO_OPTIONS = dict(
     select_every=25,
     eval_episodes=16,
     init=None,
+    stop_at=None,
 )
 
 
@@ -526,6 +527,11 @@ def cmd_train(args) -> int:
         raise CLIError(
             f"--num-envs x --rollout: must be divisible by {minibatches}, "
             f"got {args.num_envs} x {args.rollout}"
+        )
+    if args.stop_at is not None and not batch <= args.stop_at <= args.steps:
+        raise CLIError(
+            f"--stop-at: must be in [--num-envs x --rollout, --steps] = [{batch}, "
+            f"{args.steps}], got {args.stop_at}"
         )
     try:
         cfg = ppo.PPOConfig(
@@ -555,6 +561,7 @@ def cmd_train(args) -> int:
             checkpoint_every=args.checkpoint_every,
             progress=not args.quiet,
             eval_episodes=args.eval_episodes,
+            stop_at=args.stop_at,
         )
     except (FileNotFoundError, ValueError) as e:
         field, _, rule = str(e).partition(":")  # a PPOConfig field's error names its option
@@ -962,6 +969,14 @@ def build_parser() -> argparse.ArgumentParser:
         "the finger's errors in deg want ~0.05",
     )
     p.add_argument("--seed", type=_seed, default=0)
+    p.add_argument(
+        "--stop-at",
+        type=_positive(int),
+        metavar="STEPS",
+        help="stop after the iteration that reaches this many env steps, as at the end "
+        "(checkpoint, scoring, evaluation); the learning rate keeps --steps' schedule, "
+        "so --resume with a later --stop-at takes the run further",
+    )
     p.add_argument("--checkpoint-every", type=_positive(int), metavar="ITERS", help="default 50")
     p.add_argument(
         "--select-every",

@@ -142,6 +142,32 @@ def test_resume_continues(short_run, tmp_path):
     assert all(same)
 
 
+@pytest.mark.slow  # CI time: three short PPO runs
+def test_stop_at_ends_a_run_early_on_the_full_runs_schedule(tmp_path):
+    """`stop_at` (--stop-at) ends a run after the iteration that reaches it, checkpointed
+    and scored there, with the learning-rate schedule of the whole run (its iterations
+    are the uninterrupted run's); --resume then takes it to the end."""
+    batch = 64 * 32
+    cfg = ppo.PPOConfig(
+        env="PhalangeTrack", total_steps=5 * batch, num_envs=64, rollout=32, seed=1,
+        select_every=2,
+    )  # fmt: skip
+    run = lambda out, **kw: ppo.train(  # noqa: E731
+        cfg, tmp_path / out, checkpoint_every=10, progress=False, eval_episodes=0, **kw
+    )
+    full = run("full")
+    part = run("part", stop_at=2 * batch - 5)  # within iteration 2
+    assert [r["iteration"] for r in part["history"]] == [1, 2]
+    assert json.loads((tmp_path / "part" / "checkpoint.json").read_text())["iteration"] == 2
+    for a, b in zip(part["history"], full["history"][:2]):  # NaN where nothing was scored
+        np.testing.assert_equal({**a, "wall_s": 0}, {**b, "wall_s": 0})
+    assert np.isfinite(part["history"][-1]["select_return"])  # scored at the stop
+    rest = run("part", resume=True)
+    assert [r["iteration"] for r in rest["history"]] == [1, 2, 3, 4, 5]
+    with pytest.raises(ValueError, match=r"^stop_at: must be in \[num_envs x rollout, total"):
+        run("bad", stop_at=6 * batch)
+
+
 @pytest.mark.slow  # CI time: the short PPO run (or two rollouts) costs minutes
 def test_init_starts_from_the_checkpoint(short_run, tmp_path):
     """`init` starts a run from a checkpoint's network and normaliser: after one
@@ -251,6 +277,7 @@ def test_cli_help(command):
         (("train", "--out", "x", "--gamma", "1"), "--gamma: must be in (0, 1), got 1.0"),
         (("train", "--out", "x", "--reward-scale", "0"), "--reward-scale: must be > 0"),
         (("train", "--out", "x", "--select-every", "-1"), "--select-every: must be >= 0"),
+        (("train", "--out", "x", "--stop-at", "100"), "--stop-at: must be in [--num-envs x"),
         (("train", "--out", "x", "--init", "no/such.eqx"), "--init: no/such.eqx: not a check"),
     ],
 )

@@ -12,7 +12,11 @@ adam with a linearly decaying learning rate). Writes into
 at the end, each atomically; --resume continues from them with the same settings: the
 weights, optimiser state and iteration count are restored, the episodes restart),
 metrics.csv, learning_curve.png and eval.json (the agent next to the PD CNS, zero,
-random and pre-tension policies on fixed seeds).
+random and pre-tension policies on fixed seeds). `stop_at` (`--stop-at`) ends a run
+early, after the iteration that reaches that many env steps, as if it ended there
+(checkpoint, scoring, evaluation), while the learning rate keeps the schedule of
+`total_steps`: a run is stopped at a budget, and `--resume` with a later `--stop-at`
+takes it further.
 
 PPO's return has setbacks (an exploratory episode that terminates), so every
 `select_every` iterations the mean-action policy is scored on `select_episodes` fixed
@@ -274,13 +278,27 @@ def make(cfg: PPOConfig, env=None, params=None):
 
 
 def train(
-    cfg: PPOConfig, out: Path, *, resume=False, checkpoint_every=50, progress=True, eval_episodes=16
+    cfg: PPOConfig,
+    out: Path,
+    *,
+    resume=False,
+    checkpoint_every=50,
+    progress=True,
+    eval_episodes=16,
+    stop_at: int | None = None,
 ) -> dict:
-    """Run PPO for `cfg`; returns the metrics history, the final model and the best one
-    (`best`, the last when `select_every` is 0), and with `eval_episodes` the best's
-    evaluation (`eval`)."""
+    """Run PPO for `cfg` (to `stop_at` env steps, when given); returns the metrics history,
+    the final model and the best one (`best`, the last when `select_every` is 0), and
+    with `eval_episodes` the best's evaluation (`eval`)."""
     if not checkpoint_every >= 1:
         raise ValueError(f"checkpoint_every: must be >= 1 iteration, got {checkpoint_every!r}")
+    batch = cfg.num_envs * cfg.rollout
+    if stop_at is not None and not batch <= stop_at <= cfg.total_steps:
+        raise ValueError(
+            f"stop_at: must be in [num_envs x rollout, total_steps] = [{batch}, "
+            f"{cfg.total_steps}] env steps, got {stop_at!r}"
+        )
+    last = cfg.iterations if stop_at is None else min(-(-stop_at // batch), cfg.iterations)
     if not eval_episodes >= 0:
         raise ValueError(f"eval_episodes: must be >= 0, got {eval_episodes!r}")
     from tqdm.auto import tqdm
@@ -322,9 +340,9 @@ def train(
         best_return = best_meta["select_return"]
     t0 = time.perf_counter()
     bar = tqdm(
-        range(start, cfg.iterations),
+        range(start, last),
         initial=start,
-        total=cfg.iterations,
+        total=last,
         disable=not progress,
         unit="it",
         desc=cfg.env,
@@ -356,7 +374,7 @@ def train(
             },
         }
         row["select_return"] = float("nan")
-        scoring = cfg.select_every and ((i + 1) % cfg.select_every == 0 or i + 1 == cfg.iterations)
+        scoring = cfg.select_every and ((i + 1) % cfg.select_every == 0 or i + 1 == last)
         if scoring:
             row["select_return"] = float(score(model))
         history.append(row)  # before best.json is written, so its history ends at its row
@@ -364,7 +382,7 @@ def train(
             best, best_return = model, row["select_return"]
             _agent.save(best_path, model, {**meta(i + 1), "select_return": best_return})
         bar.set_postfix(ret=f"{row['episode_return']:.2f}", err=f"{row['tip_error_mm']:.2f}mm")
-        if (i + 1) % checkpoint_every == 0 or i + 1 == cfg.iterations:
+        if (i + 1) % checkpoint_every == 0 or i + 1 == last:
             _agent.save_tree(out / "optimizer.eqx", opt_state)
             _agent.save(ckpt, model, meta(i + 1))
     bar.close()
@@ -373,11 +391,11 @@ def train(
 
     if not cfg.select_every:  # best.eqx is the last model
         best = model
-        _agent.save(best_path, model, {**meta(cfg.iterations), "select_return": float("nan")})
+        _agent.save(best_path, model, {**meta(last), "select_return": float("nan")})
     result = {"history": history, "model": model, "best": best}
     baselines = {}
     if eval_episodes > 0:
-        cost = {k: [v] for k, v in run_cost(meta(cfg.iterations)).items()}
+        cost = {k: [v] for k, v in run_cost(meta(last)).items()}
         rows = evaluate(
             env, params, {"ppo": _agent.as_policy(best)}, eval_episodes, training={"ppo": cost}
         )
